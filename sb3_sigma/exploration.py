@@ -1,0 +1,73 @@
+"""The four exploration strategies (SPEC section 4): how greedy actions become decision rules.
+
+A strategy acts in two stages, both at the start of a trajectory (the thesis's assumption 4, which
+is exact for every strategy here, since nothing a plan depends on changes during an episode):
+
+1. :meth:`Exploration.draw` decides which (timestep, agent) pairs explore;
+2. :meth:`Exploration.rule` turns the greedy actions of one agent at one timestep (one per
+   action-observation history) into its decision rule, an array ``[n_aoh, n_actions]``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+STRATEGIES = ("individual-actions", "individual-rules", "joint-rules", "sequenced")
+
+
+def one_hot_rule(actions: np.ndarray, n_actions: int) -> np.ndarray:
+    """The deterministic decision rule taking ``actions[k]`` after history k."""
+    rule = np.zeros((len(actions), n_actions))
+    rule[np.arange(len(actions)), actions] = 1.0
+    return rule
+
+
+def epsilon_soft_rule(greedy: np.ndarray, n_actions: int, epsilon: float) -> np.ndarray:
+    """Epsilon-greedy as a stochastic rule (thesis Alg. 5, Eq. 6.4.1)."""
+    rule = np.full((len(greedy), n_actions), epsilon / n_actions)
+    rule[np.arange(len(greedy)), greedy] += 1.0 - epsilon
+    return rule
+
+
+class Exploration:
+    """One exploration strategy with a constant epsilon.
+
+    :param strategy: one of :data:`STRATEGIES`.
+    :param epsilon: exploration probability.
+    """
+
+    def __init__(self, strategy: str, epsilon: float) -> None:
+        if strategy not in STRATEGIES:
+            raise ValueError(f"unknown exploration {strategy!r}; choose one of {STRATEGIES}")
+        self.strategy = strategy
+        self.epsilon = epsilon
+
+    def draw(self, horizon: int, n_agents: int, rng: np.random.Generator) -> np.ndarray:
+        """Which agents follow a random rule at each timestep, ``bool [horizon, n_agents]``.
+
+        Individual and sequenced strategies flip one coin per agent and step (Alg. 6), the joint
+        strategy one coin per step for all agents (chapter 8); individual actions never replace the
+        rule (their randomness lives in the stochastic rule itself).
+        """
+        if self.strategy == "individual-actions" or self.epsilon == 0.0:
+            return np.zeros((horizon, n_agents), dtype=bool)
+        if self.strategy == "joint-rules":
+            coins = rng.random(horizon) < self.epsilon
+            return np.repeat(coins[:, None], n_agents, axis=1)
+        return rng.random((horizon, n_agents)) < self.epsilon
+
+    def rule(
+        self, greedy: np.ndarray, n_actions: int, explore: bool, rng: np.random.Generator
+    ) -> np.ndarray:
+        """The decision rule of one agent at one step.
+
+        :param greedy: greedy action per history, ``int [n_aoh]``.
+        :param n_actions: the agent's number of actions.
+        :param explore: whether :meth:`draw` chose a random rule for this (step, agent).
+        :param rng: draws the random rule.
+        """
+        if self.strategy == "individual-actions":
+            return epsilon_soft_rule(greedy, n_actions, self.epsilon)
+        if explore:
+            return one_hot_rule(rng.integers(0, n_actions, size=len(greedy)), n_actions)
+        return one_hot_rule(greedy, n_actions)

@@ -1,0 +1,194 @@
+"""The tabular Dec-POMDP model, its validation, the built-in Dec-Tiger, and :func:`load_problem`.
+
+Index conventions used everywhere in the package (the MADP convention): a joint action (or joint
+observation) index is the row-major ravel of the individual indices with agent 0 the most
+significant digit, ``ja = np.ravel_multi_index((a_0, ..., a_{n-1}), n_actions)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+PROBABILITY_TOLERANCE = 1e-6
+
+
+class ProblemError(ValueError):
+    """A Dec-POMDP model is invalid (bad shapes, or rows that are not distributions)."""
+
+
+@dataclass(frozen=True, eq=False)
+class DecPOMDP:
+    """A finite tabular Dec-POMDP.
+
+    :param name: a short name (the built-in name or the file stem).
+    :param state_names: one name per state.
+    :param action_names: per agent, one name per individual action.
+    :param observation_names: per agent, one name per individual observation.
+    :param b0: start distribution over states, shape ``[S]``.
+    :param T: transition probabilities ``T[s, ja, s']``.
+    :param O: observation probabilities ``O[ja, s', jo]``.
+    :param R: expected immediate reward ``R[s, ja]``.
+    :param discount: the discount factor gamma.
+    """
+
+    name: str
+    state_names: list[str]
+    action_names: list[list[str]]
+    observation_names: list[list[str]]
+    b0: np.ndarray
+    T: np.ndarray
+    O: np.ndarray
+    R: np.ndarray
+    discount: float = 1.0
+    source: str = field(default="built-in")
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.action_names)
+
+    @property
+    def n_states(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def n_actions(self) -> tuple[int, ...]:
+        return tuple(len(a) for a in self.action_names)
+
+    @property
+    def n_observations(self) -> tuple[int, ...]:
+        return tuple(len(o) for o in self.observation_names)
+
+    @property
+    def n_joint_actions(self) -> int:
+        return int(np.prod(self.n_actions))
+
+    @property
+    def n_joint_observations(self) -> int:
+        return int(np.prod(self.n_observations))
+
+    def joint_action(self, actions: tuple[int, ...] | list[int]) -> int:
+        """Index of the joint action made of one individual action per agent."""
+        return int(np.ravel_multi_index(tuple(actions), self.n_actions))
+
+    def individual_actions(self, joint_action: int) -> tuple[int, ...]:
+        """Individual action indices of a joint action index."""
+        return tuple(int(a) for a in np.unravel_index(joint_action, self.n_actions))
+
+    def joint_observation(self, observations: tuple[int, ...] | list[int]) -> int:
+        """Index of the joint observation made of one individual observation per agent."""
+        return int(np.ravel_multi_index(tuple(observations), self.n_observations))
+
+    def individual_observations(self, joint_observation: int) -> tuple[int, ...]:
+        """Individual observation indices of a joint observation index."""
+        return tuple(int(o) for o in np.unravel_index(joint_observation, self.n_observations))
+
+    def with_discount(self, discount: float | None) -> DecPOMDP:
+        """This problem with another discount (``None`` keeps the current one)."""
+        if discount is None:
+            return self
+        if not 0.0 < discount <= 1.0:
+            raise ProblemError(f"discount must be in (0, 1], got {discount}")
+        return replace(self, discount=float(discount))
+
+    def validate(self) -> DecPOMDP:
+        """Check shapes and that b0, every T[s, ja, :] and every O[ja, s', :] sum to 1.
+
+        :raises ProblemError: naming the first offending distribution.
+        :return: the problem itself, for chaining.
+        """
+        S, JA, JO = self.n_states, self.n_joint_actions, self.n_joint_observations
+        if self.n_agents < 2:
+            raise ProblemError(f"a Dec-POMDP needs at least 2 agents, got {self.n_agents}")
+        if len(self.observation_names) != self.n_agents:
+            raise ProblemError("action and observation lists must have one entry per agent")
+        for what, array, shape in (
+            ("b0", self.b0, (S,)),
+            ("T", self.T, (S, JA, S)),
+            ("O", self.O, (JA, S, JO)),
+            ("R", self.R, (S, JA)),
+        ):
+            if array.shape != shape:
+                raise ProblemError(f"{what} has shape {array.shape}, expected {shape}")
+        if abs(self.b0.sum() - 1.0) > PROBABILITY_TOLERANCE or (self.b0 < 0).any():
+            raise ProblemError(f"start distribution sums to {self.b0.sum():.6g}, expected 1")
+        for what, array, label in (("T", self.T, "state"), ("O", self.O, "end state")):
+            sums = array.sum(axis=-1)
+            bad = np.argwhere((np.abs(sums - 1.0) > PROBABILITY_TOLERANCE) | (array < 0).any(-1))
+            if len(bad):
+                i, j = bad[0]
+                ja, s = (j, i) if what == "T" else (i, j)
+                raise ProblemError(
+                    f"{what} probabilities for joint action {self._ja_name(ja)} and {label} "
+                    f"{self.state_names[s]} sum to {sums[i, j]:.6g}, expected 1"
+                )
+        return self
+
+    def _ja_name(self, ja: int) -> str:
+        acts = self.individual_actions(int(ja))
+        return "(" + ", ".join(self.action_names[i][a] for i, a in enumerate(acts)) + ")"
+
+
+def dectiger(discount: float = 1.0) -> DecPOMDP:
+    """The Dec-Tiger problem (Nair et al. 2003), as in SPEC section 1 and thesis section 5.2."""
+    listen, n_actions = 0, 3
+    states = ["tiger-left", "tiger-right"]
+    actions = [["listen", "open-left", "open-right"] for _ in range(2)]
+    observations = [["hear-left", "hear-right"] for _ in range(2)]
+    JA = n_actions * n_actions
+    listen_listen = listen * n_actions + listen
+
+    T = np.full((2, JA, 2), 0.5)
+    T[:, listen_listen, :] = np.eye(2)
+
+    O = np.full((JA, 2, 4), 0.25)
+    hear_correct = np.array([[0.85, 0.15], [0.15, 0.85]])  # [s', o]
+    O[listen_listen] = np.einsum("sa,sb->sab", hear_correct, hear_correct).reshape(2, 4)
+
+    # Li, OL, OR for (agent 1, agent 2); columns (tiger-left, tiger-right).
+    table = {
+        (0, 0): (-2, -2), (0, 1): (-101, 9), (0, 2): (9, -101),
+        (1, 0): (-101, 9), (1, 1): (-50, 20), (1, 2): (-100, -100),
+        (2, 0): (9, -101), (2, 1): (-100, -100), (2, 2): (20, -50),
+    }  # fmt: skip
+    R = np.zeros((2, JA))
+    for (a1, a2), (r_left, r_right) in table.items():
+        R[:, a1 * n_actions + a2] = (r_left, r_right)
+    return DecPOMDP(
+        name="dectiger",
+        state_names=states,
+        action_names=actions,
+        observation_names=observations,
+        b0=np.array([0.5, 0.5]),
+        T=T,
+        O=O,
+        R=R,
+        discount=discount,
+    ).validate()
+
+
+BUILT_IN = {"dectiger": dectiger}
+
+
+def load_problem(name_or_path: str | Path, discount: float | None = None) -> DecPOMDP:
+    """Load a built-in problem by name or a MADP ``.dpomdp`` file by path.
+
+    :param name_or_path: ``"dectiger"`` or the path of a ``.dpomdp`` file.
+    :param discount: overrides the file's discount when given (published finite-horizon values
+        are undiscounted, whatever the file states).
+    :raises DpomdpError: a malformed file, naming file, line, what was found and what was expected.
+    :raises FileNotFoundError: neither a built-in name nor an existing file.
+    """
+    key = str(name_or_path)
+    if key in BUILT_IN:
+        return BUILT_IN[key]().with_discount(discount)
+    path = Path(key)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no problem {key!r}: not a built-in ({', '.join(BUILT_IN)}) and no such file"
+        )
+    from .dpomdp import read_dpomdp
+
+    return read_dpomdp(path).with_discount(discount)

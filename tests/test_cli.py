@@ -1,0 +1,206 @@
+"""Tests of the ``sb3-sigma`` command line, run as real subprocesses."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+PROBLEMS = Path(__file__).resolve().parents[2] / "shared" / "problems"
+OPTIMUM_H3 = 5.190812
+
+
+def sb3_sigma(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    """Run ``python -m sb3_sigma.cli ARGS`` from the repository root."""
+    return subprocess.run(
+        [sys.executable, "-m", "sb3_sigma.cli", *args],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def assert_one_line_error(result: subprocess.CompletedProcess) -> str:
+    """Exit status 2, no traceback, exactly one stderr line starting ``sb3-sigma: error:``."""
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("sb3-sigma: error: ")
+    return lines[0]
+
+
+def test_console_script_is_installed():
+    script = shutil.which("sb3-sigma")
+    if script is None:
+        pytest.skip("the sb3-sigma console script is not on PATH (package not installed)")
+    result = subprocess.run([script, "--help"], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0
+    assert "info" in result.stdout and "solve" in result.stdout
+
+
+def test_info_dectiger_counts():
+    result = sb3_sigma("info", "dectiger")
+    assert result.returncode == 0, result.stderr
+    out = result.stdout
+    assert re.search(r"agents\s+2\b", out)
+    assert re.search(r"states\s+2: tiger-left, tiger-right", out)
+    assert "3: listen, open-left, open-right" in out
+    assert "2: hear-left, hear-right" in out
+    assert re.search(r"joint actions\s+9\b", out)
+    assert re.search(r"joint observations\s+4\b", out)
+    rows = {
+        line.split()[0]: line.split() for line in out.splitlines() if re.match(r"\s*\d+ ", line)
+    }
+    assert sorted(rows, key=int) == ["0", "1", "2", "3", "4"]
+    # t, AOHs "216 x 216", OHs "8 x 8", sigma over (s, joint AOH), sigma over (s, joint OH)
+    assert rows["3"] == ["3", "216", "x", "216", "8", "x", "8", "93312", "128"]
+    assert rows["0"] == ["0", "1", "x", "1", "1", "x", "1", "2", "2"]
+
+
+def test_info_horizon_flag_and_file():
+    result = sb3_sigma("info", "dectiger", "--horizon", "1")
+    assert result.returncode == 0, result.stderr
+    assert re.search(r"^\s*1\s+6 x 6\s+2 x 2\s+72\s+8$", result.stdout, re.M)
+    assert not re.search(r"^\s*2\s", result.stdout, re.M)
+    if not (PROBLEMS / "dectiger.dpomdp").is_file():
+        pytest.skip(f"no problem files at {PROBLEMS}")
+    from_file = sb3_sigma("info", str(PROBLEMS / "dectiger.dpomdp"), "--horizon", "1")
+    assert from_file.returncode == 0, from_file.stderr
+    assert "72" in from_file.stdout
+
+
+def test_solve_dectiger_h3_json():
+    result = sb3_sigma("solve", "dectiger", "--horizon", "3", "--json")
+    assert result.returncode == 0, result.stderr
+    record = json.loads(result.stdout)
+    assert record["problem"] == "dectiger"
+    assert record["horizon"] == 3
+    assert record["discount"] == 1.0
+    assert abs(record["value"] - OPTIMUM_H3) < 1e-6
+    assert record["seconds"] >= 0
+    assert record["n_policies"] > 0
+    expected_last_step = {
+        "hear-left,hear-left": "open-right",
+        "hear-right,hear-right": "open-left",
+        "hear-left,hear-right": "listen",
+        "hear-right,hear-left": "listen",
+    }
+    for agent in ("agent_0", "agent_1"):
+        steps = record["policy"][agent]
+        assert steps[0] == [{"oh": "", "action": "listen"}]
+        assert {e["oh"]: e["action"] for e in steps[1]} == {
+            "hear-left": "listen",
+            "hear-right": "listen",
+        }
+        assert {e["oh"]: e["action"] for e in steps[2]} == expected_last_step
+
+
+def test_solve_dectiger_h2_text():
+    result = sb3_sigma("solve", "dectiger", "--horizon", "2")
+    assert result.returncode == 0, result.stderr
+    assert re.search(r"value\s+-4\.000000", result.stdout)
+    assert "agent_0" in result.stdout and "agent_1" in result.stdout
+    assert "listen" in result.stdout
+
+
+def test_solve_discount_flag():
+    result = sb3_sigma("solve", "dectiger", "--horizon", "2", "--discount", "0.5", "--json")
+    assert result.returncode == 0, result.stderr
+    record = json.loads(result.stdout)
+    assert record["discount"] == 0.5
+    assert abs(record["value"] - (-2.0 - 0.5 * 2.0)) < 1e-9
+
+
+def test_malformed_file_is_one_line_error(tmp_path):
+    path = tmp_path / "broken.dpomdp"
+    path.write_text("agents: 2\ndiscount: 1\nvalues: banana\nstates: 2\n")
+    line = assert_one_line_error(sb3_sigma("info", str(path)))
+    assert f"{path.name}:3:" in line, line  # the line of "values: banana"
+    assert "banana" in line
+
+
+def test_unknown_problem_is_one_line_error():
+    line = assert_one_line_error(sb3_sigma("solve", "no-such-problem", "--horizon", "2"))
+    assert "no-such-problem" in line
+
+
+def test_too_large_enumeration_fails_fast():
+    start = time.perf_counter()
+    line = assert_one_line_error(sb3_sigma("solve", "dectiger", "--horizon", "6", timeout=60))
+    assert time.perf_counter() - start < 30
+    assert "polic" in line
+
+
+def test_max_policies_flag_limits_enumeration():
+    assert_one_line_error(sb3_sigma("solve", "dectiger", "--horizon", "3", "--max-policies", "2"))
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ("solve", "dectiger", "--horizon", "0"),
+        ("solve", "dectiger", "--horizon", "three"),
+        ("solve", "dectiger"),
+        ("solve", "dectiger", "--horizon", "2", "--discount", "1.5"),
+        ("info", "dectiger", "--horizon", "-1"),
+        ("info",),
+        ("frobnicate",),
+        (),
+    ],
+    ids=["zero-horizon", "text-horizon", "no-horizon", "bad-discount", "negative", "no-problem",
+         "unknown-command", "no-command"],
+)  # fmt: skip
+def test_bad_flags_are_one_line_errors(args):
+    assert_one_line_error(sb3_sigma(*args))
+
+
+def test_closed_pipe_is_silent():
+    result = subprocess.run(
+        f"{sys.executable} -m sb3_sigma.cli solve dectiger --horizon 3 | head -1",
+        shell=True,
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.stdout.startswith("problem")
+    assert result.stderr == ""
+
+
+def test_help_still_works():
+    result = sb3_sigma("solve", "--help")
+    assert result.returncode == 0
+    assert "--max-policies" in result.stdout
+
+
+def test_user_errors_helper_in_process(capsys):
+    from sb3_sigma.cli import run_cli
+
+    def failing_main(argv):
+        raise FileNotFoundError("no problem 'x'\nsecond line")
+
+    with pytest.raises(SystemExit) as exit_info:
+        run_cli(failing_main, [])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err == "sb3-sigma: error: no problem 'x' second line\n"
+
+    class ConfigError(Exception):
+        pass
+
+    def config_main(argv):
+        raise ConfigError("bad config")
+
+    with pytest.raises(SystemExit):
+        run_cli(config_main, [], extra_errors=(ConfigError,))
+    with pytest.raises(ConfigError):
+        run_cli(config_main, [])
+    assert run_cli(lambda argv: None, []) == 0

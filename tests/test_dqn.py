@@ -1,0 +1,111 @@
+"""The next-timestep DQN: its TD target, the shared-context forward pass, save and load."""
+
+import copy
+import zipfile
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_sigma.config import RunConfig
+from sb3_sigma.dqn import NextStepDQN, link_successors
+from sb3_sigma.trainer import Trainer
+
+
+@pytest.fixture(scope="module")
+def trainer(tmp_path_factory):
+    config = RunConfig(
+        horizon=3, learner="sigma-delta", exploration="sequenced", iterations=10,
+        buffer_size=200, learning_starts=60, batch_size=8, progress=False, seed=3,
+    )  # fmt: skip
+    trainer = Trainer(config, tmp_path_factory.mktemp("run"))
+    for _ in range(50):
+        trainer.run_iteration()
+    return trainer
+
+
+def _expected_loss(trainer, i, t):
+    """The squared TD error of Eq. 4.2.1, computed by hand on the learner's next minibatch."""
+    learner = trainer.learners[i][t]
+    buffer = learner.replay_buffer
+    rng = copy.deepcopy(buffer.rng)
+    slots = rng.integers(0, trainer.memory.size, size=trainer.config.batch_size)
+    memory, view = trainer.memory, trainer.views[i][t]
+    x = th.from_numpy(view.features(memory.histories[slots, i, t], *memory.step_context(t, slots)))
+    r = th.from_numpy(memory.rewards[slots, t]).double()
+    if t + 1 < trainer.config.horizon:
+        nxt = trainer.views[i][t + 1]
+        x1 = nxt.features(memory.histories[slots, i, t + 1], *memory.step_context(t + 1, slots))
+        with th.no_grad():
+            target = (
+                r + trainer.learners[i][t + 1].q_net_target(th.from_numpy(x1)).max(1)[0].double()
+            )
+    else:
+        target = r
+    actions = th.from_numpy(memory.actions[slots, i, t])
+    with th.no_grad():
+        q = learner.q_net(x).gather(1, actions[:, None])[:, 0].double()
+    return float(((q - target) ** 2).mean())
+
+
+@pytest.mark.parametrize("i, t", [(0, 0), (1, 1), (1, 2)])
+def test_train_step_minimises_next_timestep_td_error(trainer, i, t):
+    expected = _expected_loss(trainer, i, t)
+    learner = trainer.learners[i][t]
+    learner.train(gradient_steps=1, batch_size=trainer.config.batch_size)
+    assert learner.last_loss == pytest.approx(expected, rel=1e-5)
+
+
+def test_successor_target_network_is_what_changes_the_target(trainer):
+    """Perturbing the successor's ONLINE net changes nothing; its TARGET net changes y."""
+    learner, successor = trainer.learners[0][1], trainer.learners[0][2]
+    before = _expected_loss(trainer, 0, 1)
+    with th.no_grad():
+        for p in successor.q_net.parameters():
+            p.add_(5.0)
+    assert _expected_loss(trainer, 0, 1) == pytest.approx(before)
+    successor.sync_target()
+    assert _expected_loss(trainer, 0, 1) != pytest.approx(before)
+    assert learner.successor is successor and trainer.learners[0][2].successor is None
+
+
+def test_history_q_values_equal_the_full_forward_pass(trainer):
+    view, learner = trainer.views[1][2], trainer.learners[1][2]
+    sigma = np.random.default_rng(0).dirichlet(np.ones(view.sigma_size)).astype(np.float32)
+    rules = np.random.default_rng(1).random(view.rule_size).astype(np.float32)
+    x = view.features(
+        np.arange(view.n_histories),
+        np.tile(sigma, (view.n_histories, 1)),
+        np.tile(rules, (view.n_histories, 1)),
+    )
+    with th.no_grad():
+        full = learner.q_net(th.from_numpy(x))
+    shared = learner.history_q_values(
+        th.from_numpy(view.history_table), th.from_numpy(view.context(sigma, rules))
+    )
+    np.testing.assert_allclose(shared.numpy(), full.numpy(), rtol=1e-5, atol=1e-5)
+
+
+def test_save_is_a_standard_sb3_zip_and_load_relinks(trainer, tmp_path):
+    chain = trainer.learners[1]
+    for t, learner in enumerate(chain):
+        learner.save(tmp_path / f"t{t}.zip")
+    with zipfile.ZipFile(tmp_path / "t0.zip") as archive:
+        assert {"data", "policy.pth", "policy.optimizer.pth"} <= set(archive.namelist())
+    loaded = [NextStepDQN.load(tmp_path / f"t{t}.zip", env=trainer.views[1][t]) for t in range(3)]
+    assert all(model.successor is None for model in loaded)
+    link_successors([loaded])
+    assert loaded[0].successor is loaded[1] and loaded[2].successor is None
+    for model, original in zip(loaded, chain, strict=True):
+        for a, b in zip(
+            model.q_net_target.parameters(), original.q_net_target.parameters(), strict=True
+        ):
+            th.testing.assert_close(a, b)
+
+
+def test_huber_loss_option(trainer):
+    learner = trainer.learners[0][2]
+    learner.loss = "huber"
+    learner.train(gradient_steps=1, batch_size=8)
+    assert np.isfinite(learner.last_loss)
+    learner.loss = "mse"

@@ -1,0 +1,57 @@
+"""The four exploration strategies (SPEC section 4)."""
+
+import numpy as np
+import pytest
+
+from sb3_sigma.exploration import Exploration, epsilon_soft_rule, one_hot_rule
+
+
+def test_epsilon_soft_rule_is_alg5():
+    rule = epsilon_soft_rule(np.array([2, 0]), 3, 0.1)
+    np.testing.assert_allclose(
+        rule, [[0.1 / 3, 0.1 / 3, 0.9 + 0.1 / 3], [0.9 + 0.1 / 3, 0.1 / 3, 0.1 / 3]]
+    )
+    np.testing.assert_allclose(rule.sum(axis=1), 1.0)
+
+
+def test_individual_actions_never_replace_the_rule():
+    exploration = Exploration("individual-actions", 0.5)
+    rng = np.random.default_rng(0)
+    assert not exploration.draw(3, 2, rng).any()
+    rule = exploration.rule(np.array([1, 1, 0]), 3, False, rng)
+    assert rule.min() == pytest.approx(0.5 / 3)
+
+
+@pytest.mark.parametrize("strategy", ["individual-rules", "sequenced"])
+def test_individual_rule_coins_are_per_agent_and_step(strategy):
+    mask = Exploration(strategy, 0.3).draw(3, 2, np.random.default_rng(1))
+    many = np.stack(
+        [Exploration(strategy, 0.3).draw(3, 2, np.random.default_rng(s)) for s in range(2000)]
+    )
+    assert mask.shape == (3, 2)
+    assert many.mean() == pytest.approx(0.3, abs=0.02)
+    assert (many[:, :, 0] != many[:, :, 1]).any()  # agents explore independently
+
+
+def test_joint_rules_flip_one_coin_per_step_for_all_agents():
+    many = np.stack(
+        [Exploration("joint-rules", 0.3).draw(3, 4, np.random.default_rng(s)) for s in range(2000)]
+    )
+    assert (many == many[:, :, :1]).all()
+    assert many[:, :, 0].mean() == pytest.approx(0.3, abs=0.02)
+
+
+def test_random_rules_are_deterministic_and_cover_actions():
+    exploration = Exploration("individual-rules", 1.0)
+    rng = np.random.default_rng(2)
+    greedy = np.zeros(216, dtype=np.int64)
+    rule = exploration.rule(greedy, 3, True, rng)
+    assert set(np.unique(rule)) == {0.0, 1.0}
+    np.testing.assert_array_equal(rule.sum(axis=1), 1.0)
+    assert set(rule.argmax(axis=1)) == {0, 1, 2}
+    np.testing.assert_array_equal(exploration.rule(greedy, 3, False, rng), one_hot_rule(greedy, 3))
+
+
+def test_zero_epsilon_is_greedy():
+    exploration = Exploration("joint-rules", 0.0)
+    assert not exploration.draw(3, 2, np.random.default_rng(0)).any()

@@ -1,0 +1,187 @@
+"""train.py and evaluate.py end to end, as subprocesses, on tiny budgets."""
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = [
+    "--horizon", "3", "--iterations", "300", "--learning-starts", "100", "--buffer-size", "500",
+    "--target-update-interval", "100", "--eval-interval", "100", "--eval-episodes", "20",
+    "--final-eval-episodes", "200", "--no-progress",
+]  # fmt: skip
+
+
+def run(script: str, *args, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
+    result = subprocess.run(
+        [sys.executable, str(ROOT / script), *map(str, args)],
+        cwd=cwd, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    if check:
+        assert result.returncode == 0, result.stderr
+    return result
+
+
+def assert_one_line_error(result: subprocess.CompletedProcess, *fragments: str) -> None:
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    for fragment in fragments:
+        assert fragment in lines[0]
+
+
+def tree_digest(folder: Path) -> str:
+    digest = hashlib.sha256()
+    for path in sorted(folder.rglob("*")):
+        if path.is_file():
+            digest.update(path.name.encode() + path.read_bytes())
+    return digest.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    cwd = tmp_path_factory.mktemp("work")
+    result = run("train.py", *TINY, "--name", "tiny", "--seed", "4", cwd=cwd)
+    return cwd, cwd / "runs" / "tiny", result
+
+
+def test_train_writes_a_complete_run_folder(finished_run):
+    cwd, run_dir, result = finished_run
+    assert "final mean reward" in result.stdout.strip().splitlines()[-1]
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["learner"] == "sigma-delta" and config["exploration"] == "sequenced"
+    assert config["net"] == "large" and config["iterations"] == 300 and config["seed"] == 4
+    assert "--name tiny" in (run_dir / "command.txt").read_text()
+    assert list((run_dir / "tb").glob("events.out.tfevents.*"))
+    assert sorted(p.name for p in (run_dir / "models").iterdir()) == [
+        f"agent{i}_t{t}.zip" for i in range(2) for t in range(3)
+    ]
+    results = json.loads((run_dir / "results.json").read_text())
+    for key in ("mean_reward", "exact_value", "optimal", "equilibrium", "wall_seconds"):
+        assert key in results
+    assert results["iterations"] == 300 and results["final_episodes"] == 200
+    assert results["thesis_budget"] is False
+
+
+def test_tensorboard_has_the_monitoring_scalars(finished_run):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    _, run_dir, _ = finished_run
+    events = EventAccumulator(str(run_dir / "tb"))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    expected = {"eval/mean_reward", "eval/exact_value", "eval/optimal", "eval/equilibrium"}
+    assert expected | {"time/iterations_per_second", "loss/agent0_t0", "loss/agent1_t2"} <= tags
+    assert [e.step for e in events.Scalars("eval/exact_value")] == [100, 200, 300]
+
+
+def test_evaluate_reports_the_saved_policy(finished_run):
+    cwd, run_dir, _ = finished_run
+    results = json.loads((run_dir / "results.json").read_text())
+    payload = json.loads(run("evaluate.py", run_dir, "--episodes", "500", "--json", cwd=cwd).stdout)
+    assert payload["exact_value"] == pytest.approx(results["exact_value"], abs=1e-9)
+    assert payload["optimal"] == results["optimal"]
+    assert payload["equilibrium"] == results["equilibrium"]
+    assert payload["episodes"] == 500 and "mean_reward" in payload
+    assert payload["policy"]["agent_0"][0].startswith("t=0: ")
+    again = json.loads(run("evaluate.py", run_dir, "--episodes", "500", "--json", cwd=cwd).stdout)
+    assert again["mean_reward"] == payload["mean_reward"]  # seeded
+    text = run("evaluate.py", run_dir, "--episodes", "100", cwd=cwd).stdout
+    assert "exact value:" in text and "equilibrium:" in text and "agent 1:" in text
+
+
+def test_existing_run_folder_is_never_overwritten(finished_run):
+    cwd, run_dir, _ = finished_run
+    before = tree_digest(run_dir)
+    result = run("train.py", *TINY, "--name", "tiny", cwd=cwd, check=False)
+    assert_one_line_error(result, "already exists", "--resume")
+    assert tree_digest(run_dir) == before
+
+
+def test_evaluate_rejects_missing_incomplete_and_mismatched_runs(finished_run, tmp_path):
+    cwd, run_dir, _ = finished_run
+    assert_one_line_error(
+        run("evaluate.py", tmp_path / "nope", cwd=cwd, check=False), "no run folder"
+    )
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    for name in ("config.json", "results.json"):
+        (broken / name).write_bytes((run_dir / name).read_bytes())
+    (broken / "models").mkdir()
+    assert_one_line_error(
+        run("evaluate.py", broken, cwd=cwd, check=False), "agent0_t0.zip is missing"
+    )
+    for model in (run_dir / "models").iterdir():
+        (broken / "models" / model.name).write_bytes(model.read_bytes())
+    config = json.loads((run_dir / "config.json").read_text())
+    (broken / "config.json").write_text(
+        json.dumps({**config, "learner": "sigma", "exploration": "individual-rules"})
+    )
+    assert_one_line_error(run("evaluate.py", broken, cwd=cwd, check=False), "does not match")
+
+
+@pytest.mark.parametrize(
+    "flags, fragment",
+    [
+        (["--learner", "idqn", "--exploration", "sequenced"], "valid combinations are"),
+        (["--problem", "no-such-problem"], "no problem 'no-such-problem'"),
+        (["--horizon", "3", "--force-policy", "OL,Li"], "one action per timestep"),
+        (["--learning-starts", "600", "--buffer-size", "500"], "--learning-starts cannot exceed"),
+        (["--iterations", "0"], "--iterations"),
+    ],
+)
+def test_train_rejects_impossible_flags(tmp_path, flags, fragment):
+    result = run("train.py", "--no-progress", *flags, cwd=tmp_path, check=False)
+    assert_one_line_error(result, fragment)
+    assert not (tmp_path / "runs").exists()
+
+
+def test_train_rejects_a_malformed_problem_file(tmp_path):
+    bad = tmp_path / "bad.dpomdp"
+    bad.write_text("agents: 2\ndiscount: 1\nvalues: banana\n")
+    result = run("train.py", "--problem", bad, "--no-progress", cwd=tmp_path, check=False)
+    assert_one_line_error(result, "bad.dpomdp:3")
+
+
+def test_killed_run_resumes_to_exactly_the_same_numbers(tmp_path):
+    flags = [*TINY, "--iterations", "1200", "--checkpoint-interval", "200", "--seed", "9",
+             "--learner", "sigma", "--exploration", "individual-actions"]  # fmt: skip
+    run("train.py", *flags, "--name", "whole", cwd=tmp_path)
+    process = subprocess.Popen(
+        [sys.executable, str(ROOT / "train.py"), *flags, "--name", "killed"],
+        cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    checkpoint = tmp_path / "runs" / "killed" / "checkpoint.pt"
+    deadline = time.time() + 240
+    while not checkpoint.exists() and time.time() < deadline and process.poll() is None:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    assert process.returncode == -signal.SIGKILL
+    assert not (tmp_path / "runs" / "killed" / "results.json").exists()
+    refused = run(
+        "train.py",
+        "--resume",
+        tmp_path / "runs" / "killed",
+        "--seed",
+        "1",
+        cwd=tmp_path,
+        check=False,
+    )
+    assert_one_line_error(refused, "--resume takes no other settings")
+    run("train.py", "--resume", tmp_path / "runs" / "killed", "--no-progress", cwd=tmp_path)
+    whole = json.loads((tmp_path / "runs" / "whole" / "results.json").read_text())
+    resumed = json.loads((tmp_path / "runs" / "killed" / "results.json").read_text())
+    for key in ("mean_reward", "std_reward", "exact_value", "optimal", "equilibrium", "iterations"):
+        assert resumed[key] == whole[key], key
+    finished = run("train.py", "--resume", tmp_path / "runs" / "killed", cwd=tmp_path, check=False)
+    assert_one_line_error(finished, "already finished")

@@ -1,0 +1,165 @@
+"""The lockstep trainer: exact plans, one episode per iteration, lockstep updates, seeding."""
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_sigma.config import ConfigError, RunConfig
+from sb3_sigma.problem import dectiger
+from sb3_sigma.statistic import sigma_sequence
+from sb3_sigma.trainer import Trainer, parse_forced_policy, reachable_follows
+
+THREE_AGENTS = """agents: 3
+discount: 1
+values: reward
+states: a b
+start:
+uniform
+actions:
+x y
+x y
+x y
+observations:
+p q
+p q
+p q
+T: * :
+uniform
+T: x x x :
+identity
+O: * :
+uniform
+R: x x x : a : * : * : 1
+R: y y y : b : * : * : 3
+"""
+
+
+def small(**overrides) -> RunConfig:
+    settings = dict(
+        horizon=3, iterations=40, buffer_size=100, learning_starts=20, batch_size=8,
+        target_update_interval=15, eval_interval=20, eval_episodes=20, final_eval_episodes=50,
+        progress=False,
+    )  # fmt: skip
+    settings.update(overrides)
+    return RunConfig(**settings)
+
+
+@pytest.mark.parametrize(
+    "learner, exploration",
+    [("sigma", "individual-actions"), ("sigma", "joint-rules"), ("sigma-delta", "sequenced")],
+)
+def test_plan_sigma_is_the_exact_statistic_of_the_planned_rules(tmp_path, learner, exploration):
+    trainer = Trainer(small(learner=learner, exploration=exploration, epsilon=0.5), tmp_path)
+    from sb3_sigma.trainer import plan_episode
+
+    for _ in range(5):
+        plan = plan_episode(
+            trainer.problem, trainer.views, trainer.learners, trainer.exploration, trainer.rng
+        )
+        exact = sigma_sequence(trainer.problem, plan.rules)
+        for t, row in enumerate(plan.sigmas):
+            np.testing.assert_allclose(row, exact[t].ravel(), atol=1e-7)
+        if plan.rule_rows is not None:
+            for t, row in enumerate(plan.rule_rows):
+                np.testing.assert_array_equal(row, plan.rules[t][0].ravel())
+
+
+def test_lockstep_one_episode_and_one_gradient_step_per_learner(tmp_path):
+    trainer = Trainer(small(learner="idqn", exploration="individual-rules"), tmp_path)
+    for _ in range(30):
+        trainer.run_iteration()
+    assert trainer.memory.size == 30
+    for chain in trainer.learners:
+        for learner in chain:
+            assert learner._n_updates == 30 - 20 + 1
+    # AOH indices grow as idx * 6 + a * 2 + o
+    histories, actions = trainer.memory.histories[:30], trainer.memory.actions[:30]
+    assert (histories[:, :, 0] == 0).all()
+    np.testing.assert_array_equal(histories[:, :, 1] // 2, actions[:, :, 0])
+
+
+def test_target_networks_are_copied_every_interval(tmp_path):
+    trainer = Trainer(small(learner="sigma", exploration="individual-rules"), tmp_path)
+    learner = trainer.learners[0][1]
+    for _ in range(29):
+        trainer.run_iteration()
+        if trainer.iteration == 15:
+            for a, b in zip(
+                learner.q_net.parameters(), learner.q_net_target.parameters(), strict=True
+            ):
+                th.testing.assert_close(a, b)
+    differs = any(
+        not th.equal(a, b)
+        for a, b in zip(learner.q_net.parameters(), learner.q_net_target.parameters(), strict=True)
+    )
+    assert differs
+
+
+def test_same_seed_same_numbers(tmp_path):
+    runs = []
+    for k in range(2):
+        trainer = Trainer(small(seed=5), tmp_path / str(k))
+        for _ in range(30):
+            trainer.run_iteration()
+        runs.append(trainer)
+    np.testing.assert_array_equal(runs[0].memory.actions, runs[1].memory.actions)
+    for a, b in zip(
+        runs[0].learners[1][2].q_net.parameters(),
+        runs[1].learners[1][2].q_net.parameters(),
+        strict=True,
+    ):
+        assert th.equal(a, b)
+    other = Trainer(small(seed=6), tmp_path / "other")
+    for _ in range(30):
+        other.run_iteration()
+    assert not np.array_equal(other.memory.actions, runs[0].memory.actions)
+
+
+def test_three_agents_any_problem_file(tmp_path):
+    path = tmp_path / "three.dpomdp"
+    path.write_text(THREE_AGENTS)
+    trainer = Trainer(
+        small(problem=str(path), horizon=2, learner="sigma-delta", exploration="sequenced"),
+        tmp_path / "run",
+    )
+    assert [v.rule_size for v in trainer.views[2]] == [2 + 2, 8 + 8]  # agent 2 sees agents 0, 1
+    results = trainer.train()
+    assert results["optimal"] is not None and np.isfinite(results["exact_value"])
+
+
+def test_forced_policy_names_and_abbreviations():
+    problem = dectiger()
+    joint = parse_forced_policy(problem, ["OL", "Li", "open-right"])
+    assert joint == [problem.joint_action((1, 1)), 0, problem.joint_action((2, 2))]
+    with pytest.raises(ConfigError, match="names no single action"):
+        parse_forced_policy(problem, ["OL", "fly", "Li"])
+
+
+def test_forcing_phase_reaches_the_forced_policy_then_learns(tmp_path):
+    config = small(
+        learner="sigma-delta", exploration="sequenced", net="small",
+        force_policy=["OL", "Li", "Li"],
+        iterations=20, learning_starts=50, buffer_size=200, eval_interval=50,
+        force_max_iterations=3_000, learning_rate=0.01, seed=2,
+    )  # fmt: skip
+    trainer = Trainer(config, tmp_path)
+    results = trainer.train()
+    assert trainer.force_reached
+    assert results["force_phase_iterations"] == trainer.force_ended_at < 3_000
+    assert results["iterations"] == trainer.force_ended_at + 20
+    assert trainer.memory.size == 20  # the memory restarted with the true reward
+
+
+def test_reachable_follows_checks_only_reached_histories():
+    from sb3_sigma.policy import constant_policy
+
+    problem = dectiger()
+    policy = constant_policy(problem, [1, 0, 0])
+    forced = parse_forced_policy(problem, ["OL", "Li", "Li"])
+    assert reachable_follows(problem, policy, forced)
+    assert not reachable_follows(problem, constant_policy(problem, [0, 0, 0]), forced)
+
+
+def test_impossible_combination_names_the_valid_ones():
+    with pytest.raises(ConfigError, match="valid combinations are idqn: individual-actions"):
+        RunConfig(learner="idqn", exploration="sequenced").validate()
