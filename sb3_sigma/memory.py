@@ -7,7 +7,8 @@ the same ring of episodes. Hence the design:
 
 - :class:`EpisodeMemory` stores each episode once: every agent's history index and action per
   step, the rewards, and the shared context of each step (sigma_t and the step's decision rules),
-  which is the same for all agents and so is never copied per learner;
+  which is the same for all agents and so is never copied per learner, and which a
+  :class:`ContextColumn` keeps once per distinct value, sparsely where it is sparse;
 - :class:`LearnerReplayBuffer` is the SB3 buffer of learner (i, t): it samples its own minibatch
   of episodes and builds ``observations`` with the view of (i, t) and ``next_observations`` with
   the view of (i, t+1), each in its own space.
@@ -15,6 +16,7 @@ the same ring of episodes. Hence the design:
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -25,6 +27,82 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 #: Builds network inputs from (history indices, sigma rows, rule rows) of a batch of episodes.
 FeatureFn = Callable[[np.ndarray, np.ndarray | None, np.ndarray | None], np.ndarray]
+
+
+class ContextColumn:
+    """One step's context (sigma_t, or the step's rules) for every slot of the episode ring.
+
+    Each distinct row is stored once, however many slots hold it (under individual-action
+    exploration consecutive episodes mostly share sigma), and sparsely when at most a quarter of
+    it is non-zero (under deterministic rules only the histories the rules reach have mass: at
+    Dec-Tiger h = 4, 128 of sigma_3's 93,312 entries). Rows are float32.
+
+    :param capacity: number of slots.
+    :param size: length of a row.
+    """
+
+    def __init__(self, capacity: int, size: int) -> None:
+        self.size = size
+        self.slot_entry = np.full(capacity, -1, dtype=np.int64)
+        self.entries: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
+        self.refcount: dict[int, int] = {}
+        self.by_digest: dict[bytes, int] = {}
+        self.digest_of: dict[int, bytes] = {}
+        self.next_id = 0
+
+    def put(self, slot: int, row: np.ndarray) -> None:
+        """Store ``row`` in ``slot``, replacing (and releasing) what the slot held."""
+        row = np.ascontiguousarray(row, dtype=np.float32)
+        digest = hashlib.blake2b(row.view(np.uint8), digest_size=16).digest()
+        entry = self.by_digest.get(digest)
+        if entry is None:
+            entry, self.next_id = self.next_id, self.next_id + 1
+            nonzero = np.flatnonzero(row)
+            if 4 * len(nonzero) <= self.size:
+                self.entries[entry] = (row[nonzero], nonzero.astype(np.int32))
+            else:
+                self.entries[entry] = (row, None)
+            self.by_digest[digest], self.digest_of[entry] = entry, digest
+            self.refcount[entry] = 0
+        self.refcount[entry] += 1  # before releasing the old row, which may be this one
+        self.release(slot)
+        self.slot_entry[slot] = entry
+
+    def release(self, slot: int) -> None:
+        entry = int(self.slot_entry[slot])
+        if entry < 0:
+            return
+        self.slot_entry[slot] = -1
+        self.refcount[entry] -= 1
+        if self.refcount[entry] == 0:
+            del self.refcount[entry], self.entries[entry], self.by_digest[self.digest_of.pop(entry)]
+
+    def gather(self, slots: np.ndarray) -> np.ndarray:
+        """Dense rows of ``slots``, ``float32 [len(slots), size]``."""
+        out = np.zeros((len(slots), self.size), dtype=np.float32)
+        entries = self.slot_entry[slots]
+        for entry in np.unique(entries):
+            values, index = self.entries[int(entry)]
+            rows = np.flatnonzero(entries == entry)
+            if index is None:
+                out[rows] = values
+            else:
+                out[np.ix_(rows, index)] = values
+        return out
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the stored rows."""
+        return sum(v.nbytes + (0 if i is None else i.nbytes) for v, i in self.entries.values())
+
+    def state_dict(self) -> dict:
+        return {key: getattr(self, key) for key in self._STATE}
+
+    def load_state_dict(self, state: dict) -> None:
+        for key in self._STATE:
+            setattr(self, key, state[key])
+
+    _STATE = ("slot_entry", "entries", "refcount", "by_digest", "digest_of", "next_id")
 
 
 class EpisodeMemory:
@@ -51,18 +129,13 @@ class EpisodeMemory:
         self.histories = np.zeros((capacity, n_agents, horizon), dtype=np.int64)
         self.actions = np.zeros((capacity, n_agents, horizon), dtype=np.int64)
         self.rewards = np.zeros((capacity, horizon), dtype=np.float32)
-        self.sigmas = (
-            None
-            if sigma_sizes is None
-            else [np.zeros((capacity, k), np.float32) for k in sigma_sizes]
-        )
-        self.rules = (
-            None
-            if rule_sizes is None
-            else [np.zeros((capacity, k), np.float32) for k in rule_sizes]
-        )
+        self.sigmas = self._columns(sigma_sizes)
+        self.rules = self._columns(rule_sizes)
         self.pos = 0
         self.size = 0
+
+    def _columns(self, sizes: Sequence[int] | None) -> list[ContextColumn] | None:
+        return None if sizes is None else [ContextColumn(self.capacity, k) for k in sizes]
 
     def add(
         self,
@@ -84,15 +157,19 @@ class EpisodeMemory:
         self.histories[k] = histories
         self.actions[k] = actions
         self.rewards[k] = rewards
-        for column, values in ((self.sigmas, sigmas), (self.rules, rules)):
-            if column is not None:
-                for t in range(self.horizon):
-                    column[t][k] = values[t]
+        for columns, rows in ((self.sigmas, sigmas), (self.rules, rules)):
+            if columns is not None:
+                for column, row in zip(columns, rows, strict=True):
+                    column.put(k, row)
         self.pos = (k + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
     def clear(self) -> None:
         """Forget every episode (used when a forcing phase ends)."""
+        for columns in (self.sigmas, self.rules):
+            for column in columns or ():
+                for slot in range(self.capacity):
+                    column.release(slot)
         self.pos = 0
         self.size = 0
 
@@ -100,9 +177,16 @@ class EpisodeMemory:
         self, t: int, slots: np.ndarray
     ) -> tuple[np.ndarray | None, np.ndarray | None]:
         """The sigma rows and rule rows of step ``t`` of the episodes in ``slots``."""
-        sigma = None if self.sigmas is None else self.sigmas[t][slots]
-        rules = None if self.rules is None else self.rules[t][slots]
+        sigma = None if self.sigmas is None else self.sigmas[t].gather(slots)
+        rules = None if self.rules is None else self.rules[t].gather(slots)
         return sigma, rules
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the stored episodes and contexts."""
+        columns = [*(self.sigmas or ()), *(self.rules or ())]
+        arrays = self.histories.nbytes + self.actions.nbytes + self.rewards.nbytes
+        return arrays + sum(c.nbytes + c.slot_entry.nbytes for c in columns)
 
     def state_dict(self) -> dict:
         state = {
@@ -112,10 +196,10 @@ class EpisodeMemory:
             "actions": self.actions,
             "rewards": self.rewards,
         }
-        if self.sigmas is not None:
-            state["sigmas"] = self.sigmas
-        if self.rules is not None:
-            state["rules"] = self.rules
+        for name in ("sigmas", "rules"):
+            columns = getattr(self, name)
+            if columns is not None:
+                state[name] = [column.state_dict() for column in columns]
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -124,10 +208,8 @@ class EpisodeMemory:
         self.actions[...] = state["actions"]
         self.rewards[...] = state["rewards"]
         for name in ("sigmas", "rules"):
-            column = getattr(self, name)
-            if column is not None:
-                for t, values in enumerate(state[name]):
-                    column[t][...] = values
+            for column, saved in zip(getattr(self, name) or (), state.get(name, ()), strict=True):
+                column.load_state_dict(saved)
 
 
 class LearnerReplayBuffer(BaseBuffer):

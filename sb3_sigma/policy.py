@@ -79,6 +79,8 @@ def best_response(problem: DecPOMDP, joint_policy: JointPolicy, agent: int) -> B
     ``r_t(theta^i, a) = sum_{s, theta^-i} W_t sum_{a^-i} R(s, a, a^-i) delta^-i(a^-i | theta^-i)``
     and ``V_t = max_a Q_t``; the value is ``V_0(empty)``. Ties go to the lowest action.
     """
+    if not joint_policy:
+        raise ValueError("best_response needs a joint policy of at least one step")
     weights = _own_policy_free_weights(problem, joint_policy, agent)
     A, O = problem.n_actions[agent], problem.n_observations[agent]
     horizon = len(joint_policy)

@@ -172,12 +172,16 @@ def dectiger(discount: float = 1.0) -> DecPOMDP:
 BUILT_IN = {"dectiger": dectiger}
 
 
-def load_problem(name_or_path: str | Path, discount: float | None = None) -> DecPOMDP:
+def load_problem(
+    name_or_path: str | Path, discount: float | None = None, strict: bool = True
+) -> DecPOMDP:
     """Load a built-in problem by name or a MADP ``.dpomdp`` file by path.
 
     :param name_or_path: ``"dectiger"`` or the path of a ``.dpomdp`` file.
     :param discount: overrides the file's discount when given (published finite-horizon values
         are undiscounted, whatever the file states).
+    :param strict: reject out-of-range entries and distributions that do not sum to 1; with
+        ``False`` they are skipped or renormalised with a warning (see :mod:`sb3_sigma.dpomdp`).
     :raises DpomdpError: a malformed file, naming file, line, what was found and what was expected.
     :raises FileNotFoundError: neither a built-in name nor an existing file.
     """
@@ -191,4 +195,4 @@ def load_problem(name_or_path: str | Path, discount: float | None = None) -> Dec
         )
     from .dpomdp import read_dpomdp
 
-    return read_dpomdp(path).with_discount(discount)
+    return read_dpomdp(path, strict=strict).with_discount(discount)

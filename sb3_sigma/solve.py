@@ -140,6 +140,22 @@ def format_policy(
     return "\n".join(lines)
 
 
+def _max_over_last_axis(values: np.ndarray) -> np.ndarray:
+    """``values.max(axis=-1)`` for a short last axis, as elementwise maxima (much faster)."""
+    best = values[..., 0].copy()
+    for k in range(1, values.shape[-1]):
+        np.maximum(best, values[..., k], out=best)
+    return best
+
+
+def _sum_over_last_axis(values: np.ndarray) -> np.ndarray:
+    """``values.sum(axis=-1)`` for a short last axis, as elementwise additions (much faster)."""
+    total = values[..., 0].copy()
+    for k in range(1, values.shape[-1]):
+        total += values[..., k]
+    return total
+
+
 class _GroupEnumeration:
     """All deterministic OH policies of agents 0..n-2, evaluated against the last agent's best
     response in vectorised chunks of consecutive policy indices."""
@@ -173,10 +189,15 @@ class _GroupEnumeration:
         self.n_policies = self.suffix[0]
 
     def chunks(self, max_entries: int) -> list[tuple[int, int]]:
-        """Consecutive policy ranges small enough that no array exceeds ~``max_entries``."""
+        """Consecutive policy ranges small enough that no array exceeds ~``max_entries``; when
+        possible a multiple of the last step's choices, so each chunk holds whole last-step
+        subtrees (see :meth:`_rewards_of_all_choices`)."""
         size = self.n_policies
         while size > 1 and self._chunk_entries(size) > max_entries:
             size = (size + 1) // 2
+        last = self.choices[-1]
+        if size >= last:
+            size -= size % last
         return [(lo, min(lo + size, self.n_policies)) for lo in range(0, self.n_policies, size)]
 
     def _chunk_entries(self, size: int) -> int:
@@ -195,14 +216,30 @@ class _GroupEnumeration:
         policies = np.arange(lo, hi, dtype=np.int64)
         future = None
         for t in range(self.horizon - 1, -1, -1):
-            rows = policies // self.suffix[t + 1] - bases[t]
-            q_values = rewards[t][rows]  # [n_policies, n_aoh_t, A_last]
+            q_values = self._rewards_per_policy(rewards[t], bases[t], lo, hi, t)
             if future is not None:
-                q_values += self.problem.discount * future
-            best = q_values.max(axis=2)
+                q_values = q_values + self.problem.discount * future
+            best = _max_over_last_axis(q_values)  # [n_policies, n_aoh_t]
             if t > 0:
-                future = best.reshape(len(policies), -1, self.A_last, self.O_last).sum(axis=3)
+                best = best.reshape(len(policies), -1, self.A_last, self.O_last)
+                future = _sum_over_last_axis(best)
         return best[:, 0]
+
+    def _rewards_per_policy(
+        self, rewards: np.ndarray, base: int, lo: int, hi: int, t: int
+    ) -> np.ndarray:
+        """``r_t`` of each policy in ``[lo, hi)`` from the rows of its prefixes ``(c_0..c_t)``,
+        ``[hi - lo, n_aoh_t, A_last]`` (a broadcast view where the chunk is aligned)."""
+        per_prefix = self.suffix[t + 1]
+        first, last = lo // per_prefix - base, (hi - 1) // per_prefix - base
+        rows = rewards[first : last + 1]
+        if first == last:
+            return np.broadcast_to(rows, (hi - lo,) + rows.shape[1:])
+        if lo % per_prefix == 0 and hi % per_prefix == 0:
+            shape = (len(rows), per_prefix) + rows.shape[1:]
+            return np.broadcast_to(rows[:, None], shape).reshape((hi - lo,) + rows.shape[1:])
+        policies = np.arange(lo, hi, dtype=np.int64)
+        return rewards[policies // per_prefix - base]
 
     def _forward(self, lo: int, hi: int) -> tuple[list[np.ndarray], list[int]]:
         """Per t the immediate rewards ``r_t[prefix, aoh_last, a_last]`` for the prefixes
@@ -214,15 +251,39 @@ class _GroupEnumeration:
         for t in range(self.horizon):
             next_lo, next_hi = lo // self.suffix[t + 1], (hi - 1) // self.suffix[t + 1] + 1
             prefixes = np.arange(next_lo, next_hi, dtype=np.int64)
-            parents = weights[prefixes // self.choices[t] - base]
-            group_action = self._group_actions(t, prefixes % self.choices[t])  # [q, goh]
-            reward_table = self.R[:, group_action]  # [s, q, goh, a_last]
-            rewards.append(np.einsum("qshy,sqha->qya", parents, reward_table, optimize=True))
+            parents = prefixes // self.choices[t] - base
+            if self._whole_parents(next_lo, next_hi, t):
+                rewards.append(self._rewards_of_all_choices(weights[parents[0] : parents[-1] + 1]))
+            else:
+                group_action = self._group_actions(t, prefixes % self.choices[t])  # [q, goh]
+                reward_table = self.R[:, group_action]  # [s, q, goh, a_last]
+                rewards.append(
+                    np.einsum("qshy,sqha->qya", weights[parents], reward_table, optimize=True)
+                )
             bases.append(next_lo)
             if t + 1 < self.horizon:
-                weights = self._step(t, parents, group_action)
+                group_action = self._group_actions(t, prefixes % self.choices[t])
+                weights = self._step(t, weights[parents], group_action)
                 base = next_lo
         return rewards, bases
+
+    def _whole_parents(self, lo: int, hi: int, t: int) -> bool:
+        """Whether prefixes ``[lo, hi)`` at t+1 are all the choices of whole prefixes at t, with
+        one group agent (then the rewards are an outer sum over the group's OHs)."""
+        K = self.choices[t]
+        return len(self.group) == 1 and lo % K == 0 and hi % K == 0
+
+    def _rewards_of_all_choices(self, weights: np.ndarray) -> np.ndarray:
+        """``r_t[(m, c), y, a] = sum_h Z[m, h, digit_h(c), y, a]`` for every choice c of the
+        single group agent after each parent prefix m, with
+        ``Z[m, h, a0, y, a] = sum_s W[m, s, h, y] R[s, a0, a]``, built as an outer sum over the
+        digits (OH 0 most significant): about one addition per entry."""
+        Z = np.einsum("mshy,sga->mhgya", weights, self.R, optimize=True)
+        M, H, _, Y, A = Z.shape
+        total = Z[:, 0]
+        for h in range(1, H):  # a loop over the group agent's OHs; the arrays grow by A0 each
+            total = (total[:, :, None] + Z[:, h][:, None, :]).reshape(M, -1, Y, A)
+        return total.reshape(-1, Y, A)
 
     def _step(self, t: int, weights: np.ndarray, group_action: np.ndarray) -> np.ndarray:
         """Eq. 3.1.17 for the group with Eq. 3.1.15 (own rule = ones) for the responder."""

@@ -1,0 +1,75 @@
+"""The episode memory: FIFO ring, contexts stored once and sparsely, gathered exactly."""
+
+import numpy as np
+
+from sb3_sigma.memory import ContextColumn, EpisodeMemory
+
+
+def test_context_column_stores_each_distinct_row_once():
+    column = ContextColumn(capacity=5, size=1000)
+    dense = np.random.default_rng(0).random(1000).astype(np.float32)
+    for slot in range(4):
+        column.put(slot, dense)
+    assert len(column.entries) == 1 and column.refcount[0] == 4
+    assert column.nbytes == dense.nbytes
+    np.testing.assert_array_equal(column.gather(np.array([3, 0])), np.stack([dense, dense]))
+
+
+def test_sparse_rows_are_stored_sparsely_and_gathered_exactly():
+    column = ContextColumn(capacity=3, size=10_000)
+    sparse = np.zeros(10_000, dtype=np.float32)
+    sparse[[3, 77, 9_999]] = [0.25, 0.5, 0.25]
+    column.put(0, sparse)
+    assert column.nbytes == 3 * 4 + 3 * 4  # values and int32 indices
+    other = np.zeros(10_000, dtype=np.float32)
+    other[5] = 1.0
+    column.put(1, other)
+    batch = column.gather(np.array([1, 0, 1]))
+    np.testing.assert_array_equal(batch, np.stack([other, sparse, other]))
+
+
+def test_overwritten_rows_are_released():
+    column = ContextColumn(capacity=2, size=4)
+    a, b, c = (np.eye(4, dtype=np.float32)[k] for k in range(3))
+    column.put(0, a)
+    column.put(1, b)
+    column.put(0, c)  # a has no slot left
+    assert len(column.entries) == 2
+    column.put(1, c)
+    assert len(column.entries) == 1 and column.refcount == {2: 2}
+    column.put(1, c)  # the same row into the slot that holds it
+    assert column.refcount == {2: 2}
+
+
+def test_episode_memory_is_a_fifo_ring_with_state_round_trip():
+    memory = EpisodeMemory(
+        capacity=3, n_agents=2, horizon=2, sigma_sizes=[2, 8], rule_sizes=[3, 18]
+    )
+    rng = np.random.default_rng(1)
+    episodes = []
+    for k in range(5):
+        sigmas = [
+            rng.dirichlet(np.ones(2)).astype(np.float32),
+            rng.dirichlet(np.ones(8)).astype(np.float32),
+        ]
+        rules = [np.eye(3, dtype=np.float32)[k % 3], np.zeros(18, dtype=np.float32)]
+        memory.add(np.full((2, 2), k), np.full((2, 2), k % 3), np.array([k, -k]), sigmas, rules)
+        episodes.append(sigmas)
+    assert memory.size == 3 and memory.pos == 2
+    assert sorted(memory.histories[:, 0, 0]) == [2, 3, 4]  # the two oldest were overwritten
+    slot_of_4 = int(np.flatnonzero(memory.histories[:, 0, 0] == 4)[0])
+    sigma, rules = memory.step_context(1, np.array([slot_of_4]))
+    np.testing.assert_array_equal(sigma[0], episodes[4][1])
+    np.testing.assert_array_equal(rules[0], np.zeros(18))
+    restored = EpisodeMemory(
+        capacity=3, n_agents=2, horizon=2, sigma_sizes=[2, 8], rule_sizes=[3, 18]
+    )
+    restored.load_state_dict(memory.state_dict())
+    slots = np.arange(3)
+    for t in range(2):
+        for a, b in zip(
+            restored.step_context(t, slots), memory.step_context(t, slots), strict=True
+        ):
+            np.testing.assert_array_equal(a, b)
+    memory.clear()
+    assert memory.size == 0 and all(not column.entries for column in memory.sigmas)
