@@ -21,6 +21,7 @@ from sb3_sigma.config import (
     LEARNERS,
     LOSSES,
     NETS,
+    STATISTICS,
     ConfigError,
     RunConfig,
 )
@@ -52,6 +53,13 @@ def build_parser() -> ArgumentParser:
     add("--learner", choices=LEARNERS, default=DEFAULTS.learner, help="(%(default)s)")
     add("--exploration", choices=EXPLORATIONS, default=DEFAULTS.exploration, help="(%(default)s)")
     add("--net", choices=NETS, default=DEFAULTS.net, help="(%(default)s)")
+    add(
+        "--statistic",
+        choices=STATISTICS,
+        default=DEFAULTS.statistic,
+        help="sigma over (state, joint AOH), or over (state, joint OH) for deterministic rules "
+        "(%(default)s)",
+    )
     add(
         "--hidden-sizes",
         type=int_list,

@@ -11,7 +11,10 @@ LEARNERS = ("idqn", "sigma", "sigma-delta")
 EXPLORATIONS = ("individual-actions", "individual-rules", "joint-rules", "sequenced")
 NETS = ("small", "large")
 LOSSES = ("mse", "huber")
-STATISTICS = ("aoh",)
+STATISTICS = ("aoh", "oh")
+
+#: Strategies whose decision rules are deterministic (the only ones the OH statistic allows).
+DETERMINISTIC_EXPLORATIONS = ("individual-rules", "joint-rules", "sequenced")
 
 #: Which exploration strategies each learner can use (thesis chapters 6 to 9).
 VALID_COMBINATIONS = {
@@ -40,6 +43,9 @@ class RunConfig:
     :param exploration: one of :data:`EXPLORATIONS` (see :data:`VALID_COMBINATIONS`).
     :param net: ``small`` (linear) or ``large`` (one ReLU hidden layer of ``hidden_sizes[t]``).
     :param hidden_sizes: hidden layer size per timestep, overriding the net's rule (0 = none).
+    :param statistic: ``aoh``: sigma over (state, joint AOH), Eq. 3.1.15 (the thesis); ``oh``:
+        sigma over (state, joint observation history), Eq. 3.1.17, valid with deterministic rules
+        (thesis section 11.2), exponentially smaller.
     :param iterations: training iterations (episodes).
     :param seed: seed of everything random in the run.
     :param learning_rate: RMSprop step size.
@@ -72,6 +78,7 @@ class RunConfig:
     exploration: str = "sequenced"
     net: str = "large"
     hidden_sizes: list[int] | None = None
+    statistic: str = "aoh"
     iterations: int = 1_000_000
     seed: int = 0
     learning_rate: float = 1e-3
@@ -106,6 +113,7 @@ class RunConfig:
             ("exploration", EXPLORATIONS),
             ("net", NETS),
             ("loss", LOSSES),
+            ("statistic", STATISTICS),
         ):
             if getattr(self, attr) not in allowed:
                 raise ConfigError(
@@ -116,6 +124,14 @@ class RunConfig:
             raise ConfigError(
                 f"learner {self.learner} cannot use {self.exploration} exploration; "
                 f"valid combinations are {combos}"
+            )
+        if self.statistic == "oh" and (
+            not self.uses_sigma or self.exploration not in DETERMINISTIC_EXPLORATIONS
+        ):
+            raise ConfigError(
+                "--statistic oh needs deterministic decision rules and a sigma learner: use it "
+                f"with --learner sigma or sigma-delta and --exploration "
+                f"{', '.join(DETERMINISTIC_EXPLORATIONS)}"
             )
         positive = (
             "horizon", "iterations", "batch_size", "buffer_size", "target_update_interval",

@@ -235,3 +235,40 @@ def _rule_counts(
     if sigma.shape != (problem.n_states, int(np.prod(counts))):
         raise ValueError(f"sigma of shape {sigma.shape} does not match rules over {counts} AOHs")
     return counts
+
+
+class SigmaTracker:
+    """sigma_t rolled forward along the joint rules of one episode, in either variant.
+
+    For the OH variant (Eq. 3.1.17) the rules, given over AOHs, must be deterministic; the tracker
+    keeps, per agent, the AOH each observation history reaches under the agent's own actions so
+    far, which turns the AOH rules into the actions after each OH.
+
+    :param problem: the Dec-POMDP.
+    :param variant: ``"aoh"`` (state, joint AOH) or ``"oh"`` (state, joint observation history).
+    """
+
+    def __init__(self, problem: DecPOMDP, variant: str = "aoh") -> None:
+        if variant not in ("aoh", "oh"):
+            raise ValueError(f"unknown statistic {variant!r}; choose 'aoh' or 'oh'")
+        self.problem, self.variant = problem, variant
+        self.sigma = initial_sigma(problem)
+        self.oh_aoh = [np.zeros(1, dtype=np.int64) for _ in range(problem.n_agents)]
+
+    def step(self, joint_rule: Sequence[np.ndarray]) -> np.ndarray:
+        """Advance to t+1 under ``joint_rule`` (per agent ``[n_aoh_t, A]``); returns sigma_{t+1}."""
+        problem = self.problem
+        if self.variant == "aoh":
+            self.sigma = update_sigma(problem, self.sigma, joint_rule)
+            return self.sigma
+        actions = []
+        for i, rule in enumerate(joint_rule):
+            rows = np.asarray(rule)[self.oh_aoh[i]]
+            if not np.all(rows.max(axis=1) == 1.0):
+                raise ValueError("the OH statistic needs deterministic (one-hot) decision rules")
+            actions.append(rows.argmax(axis=1))
+        self.sigma = update_sigma_oh(problem, self.sigma, actions)
+        for i, (A, O) in enumerate(zip(problem.n_actions, problem.n_observations, strict=True)):
+            base = self.oh_aoh[i] * (A * O) + actions[i] * O
+            self.oh_aoh[i] = (base[:, None] + np.arange(O)[None, :]).ravel()
+        return self.sigma

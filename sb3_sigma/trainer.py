@@ -39,7 +39,7 @@ from .histories import extend_aoh
 from .memory import EpisodeMemory
 from .policy import evaluate, is_equilibrium
 from .problem import DecPOMDP, load_problem
-from .statistic import initial_sigma, sigma_sequence, update_sigma
+from .statistic import SigmaTracker, sigma_sequence
 
 CHECKPOINT = "checkpoint.pt"
 _EMPTY = np.zeros(0, dtype=np.float32)
@@ -77,7 +77,15 @@ def build_views(problem: DecPOMDP, config: RunConfig) -> list[list[AgentTimestep
     """The view of every (agent, timestep): ``views[i][t]``."""
     return [
         [
-            AgentTimestepView(problem, config.horizon, i, t, config.uses_sigma, config.uses_rules)
+            AgentTimestepView(
+                problem,
+                config.horizon,
+                i,
+                t,
+                config.uses_sigma,
+                config.uses_rules,
+                config.statistic,
+            )
             for t in range(config.horizon)
         ]
         for i in range(problem.n_agents)
@@ -96,12 +104,13 @@ def plan_episode(
     :param exploration: shapes the rules; ``None`` gives the greedy plan (and draws nothing).
     """
     n, horizon = problem.n_agents, len(views[0])
-    sees_sigma, sees_rules = views[0][0].sees_sigma, views[0][0].sees_rules
+    first = views[0][0]
+    sees_sigma, sees_rules = first.sees_sigma, first.sees_rules
     explore = exploration.draw(horizon, n, rng) if exploration is not None else None
-    sigma = initial_sigma(problem) if sees_sigma else None
+    tracker = SigmaTracker(problem, first.statistic) if sees_sigma else None
     rules, sigmas, rule_rows = [], [] if sees_sigma else None, [] if sees_rules else None
     for t in range(horizon):
-        sigma_row = sigma.ravel().astype(np.float32) if sees_sigma else None
+        sigma_row = tracker.sigma.ravel().astype(np.float32) if sees_sigma else None
         joint, earlier = [], []
         for i in range(n):
             view = views[i][t]
@@ -122,7 +131,7 @@ def plan_episode(
         if sees_sigma:
             sigmas.append(sigma_row)
             if t + 1 < horizon:
-                sigma = update_sigma(problem, sigma, joint)
+                tracker.step(joint)
         if sees_rules:
             rule_rows.append(np.concatenate(earlier) if earlier else _EMPTY)
     return Plan(rules, sigmas, rule_rows)

@@ -7,6 +7,7 @@ from sb3_sigma.histories import aoh_to_oh, extend_aoh, n_aoh, n_oh
 from sb3_sigma.policy import deterministic_rule, oh_policy_to_joint_policy
 from sb3_sigma.problem import DecPOMDP, dectiger
 from sb3_sigma.statistic import (
+    SigmaTracker,
     _update_batched_over_joint_actions,
     initial_sigma,
     initial_sigma_oh,
@@ -222,3 +223,25 @@ def test_update_rejects_mismatched_shapes():
         update_sigma(problem, initial_sigma(problem), [rule, np.ones((1, 2))])
     with pytest.raises(ValueError, match="does not match"):
         update_sigma_oh(problem, np.ones((2, 4)) / 8, [np.zeros(1, int), np.zeros(1, int)])
+
+
+def test_tracker_oh_statistic_is_the_aoh_statistic_summed_over_actions():
+    problem = dectiger()
+    rng = np.random.default_rng(4)
+    aoh, oh = SigmaTracker(problem, "aoh"), SigmaTracker(problem, "oh")
+    for t in range(3):
+        joint = [deterministic_rule(rng.integers(0, 3, size=6**t), 3) for _ in range(2)]
+        aoh.step(joint)
+        oh.step(joint)
+        n = 6 ** (t + 1)
+        to_oh = aoh_to_oh(3, 2, t + 1)
+        summed = np.zeros((2, 2 ** (t + 1), 2 ** (t + 1)))
+        weights = aoh.sigma.reshape(2, n, n)
+        np.add.at(summed, (slice(None), to_oh[:, None], to_oh[None, :]), weights)
+        np.testing.assert_allclose(oh.sigma.reshape(summed.shape), summed, atol=1e-12)
+
+
+def test_tracker_oh_statistic_rejects_stochastic_rules():
+    problem = dectiger()
+    with pytest.raises(ValueError, match="deterministic"):
+        SigmaTracker(problem, "oh").step([np.full((1, 3), 1 / 3)] * 2)

@@ -163,3 +163,26 @@ def test_reachable_follows_checks_only_reached_histories():
 def test_impossible_combination_names_the_valid_ones():
     with pytest.raises(ConfigError, match="valid combinations are idqn: individual-actions"):
         RunConfig(learner="idqn", exploration="sequenced").validate()
+
+
+def test_oh_statistic_plans_match_the_oh_tracker(tmp_path):
+    from sb3_sigma.statistic import SigmaTracker
+    from sb3_sigma.trainer import plan_episode
+
+    config = small(learner="sigma-delta", exploration="sequenced", statistic="oh", epsilon=0.5)
+    trainer = Trainer(config, tmp_path)
+    assert [v.sigma_size for v in trainer.views[0]] == [2, 2 * 4, 2 * 16]
+    plan = plan_episode(
+        trainer.problem, trainer.views, trainer.learners, trainer.exploration, trainer.rng
+    )
+    tracker = SigmaTracker(trainer.problem, "oh")
+    for t, row in enumerate(plan.sigmas):
+        np.testing.assert_allclose(row, tracker.sigma.ravel(), atol=1e-7)
+        tracker.step(plan.rules[t])
+    results = trainer.train()
+    assert np.isfinite(results["exact_value"])
+
+
+def test_oh_statistic_needs_deterministic_rules():
+    with pytest.raises(ConfigError, match="--statistic oh needs deterministic"):
+        RunConfig(learner="sigma", exploration="individual-actions", statistic="oh").validate()

@@ -71,3 +71,10 @@ def test_view_reset_is_seeded():
     np.testing.assert_array_equal(first[0], first[1])
     draws = {tuple(view.reset(seed=s)[0][:10]) for s in range(20)}
     assert len(draws) > 1
+
+
+def test_oh_statistic_view_is_smaller_and_passes_env_checkers():
+    view = AgentTimestepView(dectiger(), 4, 1, 3, sees_sigma=True, sees_rules=True, statistic="oh")
+    assert view.sigma_size == 2 * 8 * 8  # instead of 2 * 216 * 216
+    gym_check_env(view, skip_render_check=True)
+    sb3_check_env(view, warn=False)

@@ -9,12 +9,13 @@ would be empty (i-DQN at t = 0, where the history is empty) it is one constant 1
 t = 0 learner still learns Q^i_0(a) through its bias.
 
 As an environment, a view is one decision: ``reset`` simulates the Dec-POMDP up to step t with
-every agent following a fixed joint policy (uniformly random unless :meth:`set_joint_policy` was
-called), and ``step`` takes agent i's action at t, the others acting by their rules, and ends the
-view's episode (``terminated``: this view's one decision is made). Before the last step the
-trajectory goes on in the view of (i, t+1), whose input is ``info["successor_observation"]``, in
-that view's own space; the value of that continuation is what :class:`~sb3_sigma.dqn.NextStepDQN`
-bootstraps from, through its successor learner, never from this view.
+every agent following a fixed joint policy, and ``step`` takes agent i's action at t, the others
+acting by their rules, and ends the view's episode (``terminated``: this view's one decision is
+made). Before the last step the trajectory goes on in the view of (i, t+1), whose input is
+``info["successor_observation"]``, in that view's own space; the value of that continuation is
+what :class:`~sb3_sigma.dqn.NextStepDQN` bootstraps from, through its successor learner, never
+from this view.
+
 The trainer does not step views; it uses :meth:`features` on whole batches.
 """
 
@@ -27,13 +28,17 @@ import numpy as np
 from gymnasium import spaces
 
 from sb3_sigma.env import DecPOMDPEnv
-from sb3_sigma.histories import aoh_encoding, extend_aoh, n_joint_aoh
+from sb3_sigma.histories import aoh_encoding, extend_aoh, n_joint_aoh, n_joint_oh
 from sb3_sigma.problem import DecPOMDP
-from sb3_sigma.statistic import initial_sigma, update_sigma
+from sb3_sigma.statistic import SigmaTracker
 
 
 class AgentTimestepView(gym.Env):
     """The decision of agent ``agent`` at timestep ``t`` as a single-agent environment.
+
+    As an environment it simulates with uniformly random rules, or, for the OH statistic (which
+    needs deterministic rules), with every agent always taking its first action, unless
+    :meth:`set_joint_policy` says otherwise.
 
     :param problem: the Dec-POMDP.
     :param horizon: the planning horizon h.
@@ -41,6 +46,8 @@ class AgentTimestepView(gym.Env):
     :param t: timestep (0-based, below ``horizon``).
     :param sees_sigma: the input includes sigma_t (sigma-DQN, sigma-delta-DQN).
     :param sees_rules: the input includes the current rules of agents 0..i-1 (sigma-delta-DQN).
+    :param statistic: ``"aoh"``: sigma over (state, joint AOH) (Eq. 3.1.15); ``"oh"``: over
+        (state, joint observation history) (Eq. 3.1.17), for deterministic rules only.
     """
 
     metadata = {"render_modes": []}
@@ -53,15 +60,18 @@ class AgentTimestepView(gym.Env):
         t: int,
         sees_sigma: bool = False,
         sees_rules: bool = False,
+        statistic: str = "aoh",
     ) -> None:
         if not 0 <= t < horizon or not 0 <= agent < problem.n_agents:
             raise ValueError(f"no view for agent {agent} at t={t} with horizon {horizon}")
         self.problem, self.horizon, self.agent, self.t = problem, horizon, agent, t
-        self.sees_sigma, self.sees_rules = sees_sigma, sees_rules
+        self.sees_sigma, self.sees_rules, self.statistic = sees_sigma, sees_rules, statistic
         A, O = problem.n_actions[agent], problem.n_observations[agent]
         self.history_table = aoh_encoding(A, O, t)
-        self.sigma_size = problem.n_states * n_joint_aoh(
-            problem.n_actions, problem.n_observations, t
+        self.sigma_size = problem.n_states * (
+            n_joint_oh(problem.n_observations, t)
+            if statistic == "oh"
+            else n_joint_aoh(problem.n_actions, problem.n_observations, t)
         )
         self.rule_size = rules_size(problem, t, agent) if sees_rules else 0
         context = (self.sigma_size if sees_sigma else 0) + self.rule_size
@@ -71,7 +81,7 @@ class AgentTimestepView(gym.Env):
         self.input_size = self.history_table.shape[1] + context
         self.observation_space = spaces.Box(0.0, 1.0, shape=(self.input_size,), dtype=np.float32)
         self.action_space = spaces.Discrete(A)
-        self.joint_policy = uniform_policy(problem, horizon)
+        self.joint_policy = uniform_policy(problem, horizon, deterministic=statistic == "oh")
         self._sim = DecPOMDPEnv(problem, horizon)
 
     @property
@@ -115,12 +125,12 @@ class AgentTimestepView(gym.Env):
         super().reset(seed=seed)
         self._sim.reset(seed=int(self.np_random.integers(2**31)))
         self._histories = np.zeros(self.problem.n_agents, dtype=np.int64)
-        sigma = initial_sigma(self.problem)
+        self._tracker = SigmaTracker(self.problem, self.statistic)
         for step in range(self.t):
-            sigma = update_sigma(self.problem, sigma, self.joint_policy[step])
+            self._tracker.step(self.joint_policy[step])
             self._advance(step, self._sample_actions(step))
-        self._sigma = sigma
-        return self._observation(self.t, self._histories, sigma), {}
+        self._sigma = self._tracker.sigma
+        return self._observation(self.t, self._histories, self._sigma), {}
 
     def step(self, action):
         actions = self._sample_actions(self.t)
@@ -129,7 +139,7 @@ class AgentTimestepView(gym.Env):
         last = self.t == self.horizon - 1
         info = {"successor_observation": None}
         if not last:
-            sigma = update_sigma(self.problem, self._sigma, self.joint_policy[self.t])
+            sigma = self._tracker.step(self.joint_policy[self.t])
             info["successor_observation"] = self._observation(self.t + 1, self._histories, sigma)
         obs = self._observation(self.t, self._previous, self._sigma)
         return obs, reward, True, False, info
@@ -157,7 +167,13 @@ class AgentTimestepView(gym.Env):
             self
             if step == self.t
             else AgentTimestepView(
-                self.problem, self.horizon, self.agent, step, self.sees_sigma, self.sees_rules
+                self.problem,
+                self.horizon,
+                self.agent,
+                step,
+                self.sees_sigma,
+                self.sees_rules,
+                self.statistic,
             )
         )
         rules = (
@@ -180,16 +196,16 @@ def flat_rules(joint_rule: Sequence[np.ndarray], n_agents: int) -> np.ndarray:
     return np.concatenate(parts)[None, :]
 
 
-def uniform_policy(problem: DecPOMDP, horizon: int) -> list[list[np.ndarray]]:
-    """Every agent picks uniformly at random after every history."""
+def uniform_policy(
+    problem: DecPOMDP, horizon: int, deterministic: bool = False
+) -> list[list[np.ndarray]]:
+    """Every agent picks uniformly at random after every history, or, ``deterministic``, always
+    its first action (the OH statistic needs deterministic rules)."""
     policy = []
     for t in range(horizon):
-        policy.append(
-            [
-                np.full(
-                    (n_joint_aoh([problem.n_actions[i]], [problem.n_observations[i]], t), A), 1 / A
-                )
-                for i, A in enumerate(problem.n_actions)
-            ]
-        )
+        joint = []
+        for i, A in enumerate(problem.n_actions):
+            n = n_joint_aoh([A], [problem.n_observations[i]], t)
+            joint.append(np.eye(A)[np.zeros(n, int)] if deterministic else np.full((n, A), 1 / A))
+        policy.append(joint)
     return policy

@@ -1,0 +1,26 @@
+"""Real learning: a fixed seed of sigma-delta-DQN finds the exact Dec-Tiger h=3 optimum.
+
+The budget is the quick one of the README's quick start (not the thesis budget: fewer iterations,
+a larger step size and rewards scaled by 0.02), and runs in well under two minutes.
+"""
+
+import pytest
+
+from sb3_sigma.config import RunConfig
+from sb3_sigma.trainer import Trainer
+
+
+def test_sigma_delta_dqn_reaches_the_exact_optimum(tmp_path):
+    config = RunConfig(
+        horizon=3, learner="sigma-delta", exploration="sequenced", net="large", seed=0,
+        iterations=2_000, learning_starts=200, buffer_size=2_000, target_update_interval=200,
+        learning_rate=0.003, reward_scale=0.02, eval_interval=250, eval_episodes=100,
+        final_eval_episodes=1_000, progress=False,
+    )  # fmt: skip
+    trainer = Trainer(config, tmp_path)
+    trainer.train()
+    first = [h for h in trainer.history if h["optimal"]]
+    assert first, [round(h["exact_value"], 3) for h in trainer.history]
+    assert first[0]["exact_value"] == pytest.approx(5.190812, abs=1e-6)
+    assert first[0]["equilibrium"]
+    assert trainer.history[0]["exact_value"] < 0  # it did not start there
