@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable, Sequence
+from functools import partial
 
 import numpy as np
 import torch as th
@@ -25,8 +26,10 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import BaseBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
-#: Builds network inputs from (history indices, sigma rows, rule rows) of a batch of episodes.
-FeatureFn = Callable[[np.ndarray, np.ndarray | None, np.ndarray | None], np.ndarray]
+#: Writes a batch of context rows into the zeroed float32 array slice it is given.
+Fill = Callable[[np.ndarray], None]
+#: Builds network inputs from (history indices, sigma writer, rules writer) of a batch.
+FeatureFn = Callable[[np.ndarray, Fill | None, Fill | None], np.ndarray]
 
 
 class ContextColumn:
@@ -35,7 +38,8 @@ class ContextColumn:
     Each distinct row is stored once, however many slots hold it (under individual-action
     exploration consecutive episodes mostly share sigma), and sparsely when at most a quarter of
     it is non-zero (under deterministic rules only the histories the rules reach have mass: at
-    Dec-Tiger h = 4, 128 of sigma_3's 93,312 entries). Rows are float32.
+    Dec-Tiger h = 4, 128 of sigma_3's 93,312 entries). Dense rows live in one growing pool array,
+    so that a minibatch of them is gathered in one indexing operation. Rows are float32.
 
     :param capacity: number of slots.
     :param size: length of a row.
@@ -44,7 +48,11 @@ class ContextColumn:
     def __init__(self, capacity: int, size: int) -> None:
         self.size = size
         self.slot_entry = np.full(capacity, -1, dtype=np.int64)
-        self.entries: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
+        self.slot_row = np.full(capacity, -1, dtype=np.int64)  # pool row of dense slots
+        self.pool = np.zeros((0, size), dtype=np.float32)
+        self.free_rows: list[int] = []
+        self.dense_row: dict[int, int] = {}
+        self.sparse: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.refcount: dict[int, int] = {}
         self.by_digest: dict[bytes, int] = {}
         self.digest_of: dict[int, bytes] = {}
@@ -56,44 +64,68 @@ class ContextColumn:
         digest = hashlib.blake2b(row.view(np.uint8), digest_size=16).digest()
         entry = self.by_digest.get(digest)
         if entry is None:
-            entry, self.next_id = self.next_id, self.next_id + 1
-            nonzero = np.flatnonzero(row)
-            if 4 * len(nonzero) <= self.size:
-                self.entries[entry] = (row[nonzero], nonzero.astype(np.int32))
-            else:
-                self.entries[entry] = (row, None)
+            entry = self._new_entry(row)
             self.by_digest[digest], self.digest_of[entry] = entry, digest
-            self.refcount[entry] = 0
         self.refcount[entry] += 1  # before releasing the old row, which may be this one
         self.release(slot)
         self.slot_entry[slot] = entry
+        self.slot_row[slot] = self.dense_row.get(entry, -1)
+
+    def _new_entry(self, row: np.ndarray) -> int:
+        entry, self.next_id = self.next_id, self.next_id + 1
+        nonzero = np.flatnonzero(row)
+        if 4 * len(nonzero) <= self.size:
+            self.sparse[entry] = (row[nonzero], nonzero.astype(np.int32))
+        else:
+            if not self.free_rows:
+                grown = max(16, 2 * len(self.pool))
+                self.free_rows = list(range(grown - 1, len(self.pool) - 1, -1))
+                self.pool = np.concatenate(
+                    [self.pool, np.zeros((grown - len(self.pool), self.size), np.float32)]
+                )
+            self.dense_row[entry] = self.free_rows.pop()
+            self.pool[self.dense_row[entry]] = row
+        self.refcount[entry] = 0
+        return entry
 
     def release(self, slot: int) -> None:
         entry = int(self.slot_entry[slot])
         if entry < 0:
             return
-        self.slot_entry[slot] = -1
+        self.slot_entry[slot] = self.slot_row[slot] = -1
         self.refcount[entry] -= 1
         if self.refcount[entry] == 0:
-            del self.refcount[entry], self.entries[entry], self.by_digest[self.digest_of.pop(entry)]
+            del self.refcount[entry], self.by_digest[self.digest_of.pop(entry)]
+            if entry in self.dense_row:
+                self.free_rows.append(self.dense_row.pop(entry))
+            else:
+                del self.sparse[entry]
 
     def gather(self, slots: np.ndarray) -> np.ndarray:
         """Dense rows of ``slots``, ``float32 [len(slots), size]``."""
         out = np.zeros((len(slots), self.size), dtype=np.float32)
-        entries = self.slot_entry[slots]
-        for entry in np.unique(entries):
-            values, index = self.entries[int(entry)]
-            rows = np.flatnonzero(entries == entry)
-            if index is None:
-                out[rows] = values
-            else:
-                out[np.ix_(rows, index)] = values
+        self.gather_into(slots, out)
         return out
+
+    def gather_into(self, slots: np.ndarray, out: np.ndarray) -> None:
+        """Write the first ``out.shape[1]`` columns of the rows of ``slots`` into ``out``, which
+        must be zero where a sparse row has no entry."""
+        width = out.shape[1]
+        pool_rows = self.slot_row[slots]
+        dense = pool_rows >= 0
+        if dense.any():
+            out[dense] = self.pool[pool_rows[dense], :width]
+        if not dense.all():
+            entries = self.slot_entry[slots]
+            for entry in np.unique(entries[~dense]):
+                values, index = self.sparse[int(entry)]
+                keep = index < width
+                out[np.ix_(np.flatnonzero(entries == entry), index[keep])] = values[keep]
 
     @property
     def nbytes(self) -> int:
-        """Bytes held by the stored rows."""
-        return sum(v.nbytes + (0 if i is None else i.nbytes) for v, i in self.entries.values())
+        """Bytes held by the stored rows (the pool counts whole, with its free rows)."""
+        return self.pool.nbytes + sum(v.nbytes + i.nbytes for v, i in self.sparse.values())
 
     def state_dict(self) -> dict:
         return {key: getattr(self, key) for key in self._STATE}
@@ -102,7 +134,10 @@ class ContextColumn:
         for key in self._STATE:
             setattr(self, key, state[key])
 
-    _STATE = ("slot_entry", "entries", "refcount", "by_digest", "digest_of", "next_id")
+    _STATE = (
+        "slot_entry", "slot_row", "pool", "free_rows", "dense_row", "sparse", "refcount",
+        "by_digest", "digest_of", "next_id",
+    )  # fmt: skip
 
 
 class EpisodeMemory:
@@ -173,13 +208,14 @@ class EpisodeMemory:
         self.pos = 0
         self.size = 0
 
-    def step_context(
-        self, t: int, slots: np.ndarray
-    ) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """The sigma rows and rule rows of step ``t`` of the episodes in ``slots``."""
-        sigma = None if self.sigmas is None else self.sigmas[t].gather(slots)
-        rules = None if self.rules is None else self.rules[t].gather(slots)
-        return sigma, rules
+    def step_context(self, t: int, slots: np.ndarray) -> tuple[Fill | None, Fill | None]:
+        """Writers of the sigma rows and rule rows of step ``t`` of the episodes in ``slots``
+        (each a function filling the zeroed batch slice it is given, see ``view.features``)."""
+        fills = []
+        for columns in (self.sigmas, self.rules):
+            column = None if columns is None else columns[t]
+            fills.append(None if column is None else partial(column.gather_into, slots))
+        return fills[0], fills[1]
 
     @property
     def nbytes(self) -> int:
@@ -260,6 +296,10 @@ class LearnerReplayBuffer(BaseBuffer):
     def sample(self, batch_size: int, env=None) -> ReplayBufferSamples:
         slots = self.rng.integers(0, self.size(), size=batch_size)
         return self._get_samples(slots)
+
+    def to_torch(self, array: np.ndarray, copy: bool = True) -> th.Tensor:
+        """Never copies: every array of a sample is built fresh for that sample."""
+        return super().to_torch(array, copy=False)
 
     def _get_samples(self, batch_inds: np.ndarray, env=None) -> ReplayBufferSamples:
         memory, i, t = self.memory, self.agent, self.t

@@ -10,8 +10,8 @@ def test_context_column_stores_each_distinct_row_once():
     dense = np.random.default_rng(0).random(1000).astype(np.float32)
     for slot in range(4):
         column.put(slot, dense)
-    assert len(column.entries) == 1 and column.refcount[0] == 4
-    assert column.nbytes == dense.nbytes
+    assert column.refcount == {0: 4} and list(column.dense_row) == [0]
+    assert column.nbytes == 16 * dense.nbytes  # the pool's first allocation
     np.testing.assert_array_equal(column.gather(np.array([3, 0])), np.stack([dense, dense]))
 
 
@@ -34,11 +34,28 @@ def test_overwritten_rows_are_released():
     column.put(0, a)
     column.put(1, b)
     column.put(0, c)  # a has no slot left
-    assert len(column.entries) == 2
+    assert len(column.refcount) == 2
     column.put(1, c)
-    assert len(column.entries) == 1 and column.refcount == {2: 2}
+    assert column.refcount == {2: 2}
     column.put(1, c)  # the same row into the slot that holds it
     assert column.refcount == {2: 2}
+
+
+def context(t, memory, slots, width):
+    """The sigma (width 2 or 8) or rule (3 or 18) rows that step_context writes for ``slots``."""
+    out = np.zeros((len(slots), width), dtype=np.float32)
+    sigma_fill, rules_fill = memory.step_context(t, np.array(slots))
+    (sigma_fill if width in (2, 8) else rules_fill)(out)
+    return out
+
+
+def test_gather_into_a_narrower_slice_keeps_the_first_columns():
+    column = ContextColumn(capacity=2, size=6)
+    column.put(0, np.array([0, 0, 0, 0, 0, 1], dtype=np.float32))  # sparse
+    column.put(1, np.arange(1, 7, dtype=np.float32))  # dense
+    out = np.zeros((2, 4), dtype=np.float32)
+    column.gather_into(np.array([0, 1]), out)
+    np.testing.assert_array_equal(out, [[0, 0, 0, 0], [1, 2, 3, 4]])
 
 
 def test_episode_memory_is_a_fifo_ring_with_state_round_trip():
@@ -58,18 +75,25 @@ def test_episode_memory_is_a_fifo_ring_with_state_round_trip():
     assert memory.size == 3 and memory.pos == 2
     assert sorted(memory.histories[:, 0, 0]) == [2, 3, 4]  # the two oldest were overwritten
     slot_of_4 = int(np.flatnonzero(memory.histories[:, 0, 0] == 4)[0])
-    sigma, rules = memory.step_context(1, np.array([slot_of_4]))
+    sigma, rules = (context(1, memory, [slot_of_4], k) for k in (8, 18))
     np.testing.assert_array_equal(sigma[0], episodes[4][1])
     np.testing.assert_array_equal(rules[0], np.zeros(18))
     restored = EpisodeMemory(
         capacity=3, n_agents=2, horizon=2, sigma_sizes=[2, 8], rule_sizes=[3, 18]
     )
     restored.load_state_dict(memory.state_dict())
-    slots = np.arange(3)
-    for t in range(2):
-        for a, b in zip(
-            restored.step_context(t, slots), memory.step_context(t, slots), strict=True
-        ):
-            np.testing.assert_array_equal(a, b)
+    for t, width in ((0, 2), (1, 8)):
+        a, b = (context(t, m, [0, 1, 2], width) for m in (restored, memory))
+        np.testing.assert_array_equal(a, b)
     memory.clear()
-    assert memory.size == 0 and all(not column.entries for column in memory.sigmas)
+    assert memory.size == 0 and all(not column.refcount for column in memory.sigmas)
+
+
+def test_dense_pool_reuses_released_rows():
+    column = ContextColumn(capacity=2, size=8)
+    rng = np.random.default_rng(3)
+    rows = [rng.random(8).astype(np.float32) + 0.1 for _ in range(40)]
+    for k, row in enumerate(rows):
+        column.put(k % 2, row)
+    assert len(column.pool) == 16  # never more than two rows alive
+    np.testing.assert_array_equal(column.gather(np.array([0, 1])), np.stack(rows[-2:]))

@@ -21,7 +21,7 @@ The trainer does not step views; it uses :meth:`features` on whole batches.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -91,22 +91,27 @@ class AgentTimestepView(gym.Env):
     def features(
         self,
         histories: np.ndarray,
-        sigma: np.ndarray | None = None,
-        rules: np.ndarray | None = None,
+        sigma: np.ndarray | Fill | None = None,
+        rules: np.ndarray | Fill | None = None,
     ) -> np.ndarray:
         """Inputs for a batch: ``float32 [batch, input_size]``.
 
         :param histories: AOH index of agent i at t, ``int [batch]``.
-        :param sigma: flattened sigma_t per row, ``[batch, sigma_size]`` (sigma views).
-        :param rules: flattened rules of agents 0..n-2 per row (only the first ``rule_size``
-            columns, those of agents 0..i-1, are used).
+        :param sigma: flattened sigma_t per row, ``[batch, sigma_size]`` (sigma views), or a
+            function writing those rows into the slice of the batch it is given (so that a replay
+            memory gathers straight into the batch, with no intermediate copy).
+        :param rules: flattened rules of agents 0..n-2 per row, or such a function (only the first
+            ``rule_size`` columns, those of agents 0..i-1, are used).
         """
-        parts = [self.history_table[histories]]
+        out = np.zeros((len(histories), self.input_size), dtype=np.float32)
+        width = self.history_table.shape[1]
+        out[:, :width] = self.history_table[histories]
         if self.sees_sigma:
-            parts.append(sigma)
+            _fill(out[:, width : width + self.sigma_size], sigma)
+            width += self.sigma_size
         if self.sees_rules:
-            parts.append(rules[:, : self.rule_size])
-        return np.concatenate(parts, axis=1, dtype=np.float32)
+            _fill(out[:, width:], rules)
+        return out
 
     def context(self, sigma: np.ndarray | None, rules: np.ndarray | None) -> np.ndarray:
         """The part of the input shared by all histories, ``float32 [context_size]``."""
@@ -180,6 +185,17 @@ class AgentTimestepView(gym.Env):
             flat_rules(self.joint_policy[step], view.problem.n_agents) if view.sees_rules else None
         )
         return view.features(histories[[self.agent]], sigma.reshape(1, -1), rules)[0]
+
+
+#: Writes a batch of context rows into the float32 array slice it is given.
+Fill = Callable[[np.ndarray], None]
+
+
+def _fill(target: np.ndarray, source: np.ndarray | Fill) -> None:
+    if callable(source):
+        source(target)
+    else:
+        target[...] = source[:, : target.shape[1]]
 
 
 def rules_size(problem: DecPOMDP, t: int, agent: int) -> int:

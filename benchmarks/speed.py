@@ -1,0 +1,216 @@
+"""Speed and memory of the learners, beside the thesis's Table 5.5 (not a test).
+
+    python benchmarks/speed.py            # thesis size: memory 20,000 per learner (about 40 min)
+    python benchmarks/speed.py --quick    # memory 500, a few hundred iterations (under 3 min)
+
+Every configuration runs in its own process (so its peak resident memory is its own): it trains
+Dec-Tiger with the thesis's settings (small net unless stated, batch 50, learning starts 5,000,
+target copies every 10,000) until the replay memory is full, then times ``--measure`` more
+iterations. It reports seconds per 1000 iterations, the share of an iteration spent in gradient
+steps (forward, backward and RMSprop of every learner) against everything else (rule
+reconstruction, sigma, the simulator, building minibatches from the replay memory, bookkeeping),
+the peak resident memory and the bytes held by the replay memory, then the target ratios. All
+figures come from the same run on the same machine, so compare them with each other; the thesis
+column is their machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: Thesis Table 5.5, seconds per 1000 iterations, h = 1..4.
+THESIS = {"idqn": [5.97, 11.87, 19.95, 28.67], "sigma": [5.86, 21.83, 105.81, 4686.02]}
+
+
+def configurations(quick: bool) -> list[dict]:
+    """(name, RunConfig settings) of every measured configuration."""
+    runs = []
+    for learner in ("idqn", "sigma"):
+        for h in (1, 2, 3, 4):
+            runs.append({"learner": learner, "horizon": h, "exploration": "individual-actions"})
+    runs.append({"learner": "sigma-delta", "horizon": 3, "exploration": "sequenced"})
+    runs.append(
+        {"learner": "sigma-delta", "horizon": 3, "exploration": "sequenced", "net": "large"}
+    )
+    for exploration in ("individual-rules", "joint-rules"):
+        runs.append({"learner": "sigma", "horizon": 4, "exploration": exploration})
+    for h in (3, 4, 5):
+        runs.append(
+            {"learner": "sigma-delta", "horizon": h, "exploration": "sequenced", "statistic": "oh"}
+        )
+    return runs
+
+
+def label(settings: dict) -> str:
+    parts = [settings["learner"], f"h={settings['horizon']}", settings["exploration"]]
+    parts.append(settings.get("net", "small"))
+    if settings.get("statistic", "aoh") != "aoh":
+        parts.append(f"{settings['statistic']} statistic")
+    return " ".join(parts)
+
+
+def measure(settings: dict, buffer_size: int, learning_starts: int, iterations: int) -> dict:
+    """Run in the child process: fill the memory while training, then time ``iterations``."""
+    from sb3_sigma.config import RunConfig
+    from sb3_sigma.dqn import NextStepDQN
+    from sb3_sigma.memory import LearnerReplayBuffer
+    from sb3_sigma.trainer import Trainer
+
+    clock = {"train": 0.0, "sample": 0.0}
+
+    def timed(function, key):
+        def wrapper(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                clock[key] += time.perf_counter() - start
+
+        return wrapper
+
+    NextStepDQN.train = timed(NextStepDQN.train, "train")
+    LearnerReplayBuffer.sample = timed(LearnerReplayBuffer.sample, "sample")
+    config = RunConfig(
+        **{"net": "small", **settings},
+        buffer_size=buffer_size,
+        learning_starts=learning_starts,
+        progress=False,
+    )
+    with tempfile.TemporaryDirectory() as folder:
+        trainer = Trainer(config, Path(folder))
+        while trainer.memory.size < buffer_size:
+            trainer.run_iteration()
+        clock.update(train=0.0, sample=0.0)
+        start = time.perf_counter()
+        for _ in range(iterations):
+            trainer.run_iteration()
+        total = time.perf_counter() - start
+    gradient = clock["train"] - clock["sample"]
+    return {
+        "label": label(settings),
+        **settings,
+        "seconds_per_1000": 1000 * total / iterations,
+        "gradient_share": gradient / total,
+        "replay_share": clock["sample"] / total,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "memory_mb": trainer.memory.nbytes / 2**20,
+        "buffer_size": buffer_size,
+    }
+
+
+def run_child(settings: dict, args: argparse.Namespace) -> dict:
+    command = [sys.executable, __file__, "--child", json.dumps(settings)]
+    command += [
+        "--buffer-size",
+        str(args.buffer_size),
+        "--learning-starts",
+        str(args.learning_starts),
+    ]
+    command += ["--measure", str(args.measure)]
+    result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+    if result.returncode != 0:
+        return {"label": label(settings), **settings, "error": result.stderr.strip()[-500:]}
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def print_report(rows: list[dict], args: argparse.Namespace) -> None:
+    size = "thesis size" if args.buffer_size == 20_000 else "QUICK, not thesis size"
+    print(f"\nDec-Tiger, memory {args.buffer_size} per learner ({size}), {args.measure} timed "
+          f"iterations after the memory filled, torch threads 1\n")  # fmt: skip
+    columns = ["configuration", "s / 1000 it", "thesis", "gradient steps", "replay", "other"]
+    print("| " + " | ".join([*columns, "peak RSS MB", "memory MB"]) + " |")
+    print("|" + "---|" * 8)
+    for row in rows:
+        if "error" in row:
+            print(f"| {row['label']} | failed: {row['error'].splitlines()[-1]} |")
+            continue
+        thesis = ""
+        if row["exploration"] == "individual-actions" and row["learner"] in THESIS:
+            thesis = f"{THESIS[row['learner']][row['horizon'] - 1]:.2f}"
+        other = 1 - row["gradient_share"] - row["replay_share"]
+        print(
+            f"| {row['label']} | {row['seconds_per_1000']:.2f} | {thesis} | "
+            f"{row['gradient_share']:.0%} | {row['replay_share']:.0%} | {other:.0%} | "
+            f"{row['peak_rss_mb']:.0f} | {row['memory_mb']:.1f} |"
+        )
+
+    def find(**match):
+        for row in rows:
+            if "error" not in row and all(row.get(k, d) == v for k, v, d in _with_defaults(match)):
+                return row
+        return None
+
+    print("\nTargets (issue 5):")
+    idqn3 = find(learner="idqn", horizon=3, exploration="individual-actions")
+    sigma3 = find(learner="sigma", horizon=3, exploration="individual-actions")
+    if idqn3 and sigma3:
+        ratio = sigma3["seconds_per_1000"] / idqn3["seconds_per_1000"]
+        print(f"- sigma-DQN / i-DQN per iteration at h=3: {ratio:.2f} (target <= 1.3; thesis 5.30)")
+    for row in (r for r in rows if r.get("horizon") == 3 and "error" not in r):
+        outside = 1 - row["gradient_share"]
+        print(f"- outside gradient steps, {row['label']}: {outside:.0%} (target <= 33%)")
+    for row in (r for r in rows if r.get("horizon") == 4 and r.get("learner") == "sigma"):
+        if "error" in row:
+            continue
+        print(
+            f"- {row['label']}: {row['seconds_per_1000']:.1f} s / 1000 it (target <= 60), "
+            f"peak {row['peak_rss_mb'] / 1024:.2f} GB (target <= 4)"
+        )
+    for row in (r for r in rows if r.get("horizon") == 3 and "error" not in r):
+        print(f"- peak memory, {row['label']}: {row['peak_rss_mb'] / 1024:.2f} GB (target <= 1.5)")
+    h5 = [r for r in rows if r.get("horizon") == 5 and "error" not in r]
+    for row in h5:
+        print(f"- {row['label']}: {row['seconds_per_1000']:.1f} s / 1000 it, "
+              f"peak {row['peak_rss_mb'] / 1024:.2f} GB (target <= 8)")  # fmt: skip
+
+
+def _with_defaults(match: dict):
+    defaults = {"net": "small", "statistic": "aoh"}
+    for key, value in match.items():
+        yield key, value, defaults.get(key)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="memory 500, 100 timed iterations")
+    parser.add_argument("--buffer-size", type=int, default=None)
+    parser.add_argument("--learning-starts", type=int, default=None)
+    parser.add_argument("--measure", type=int, default=None, help="timed iterations")
+    parser.add_argument("--only", default=None, help="run configurations whose label has this")
+    parser.add_argument("--json", dest="json_out", default=None, help="also write rows here")
+    parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    args.buffer_size = args.buffer_size or (500 if args.quick else 20_000)
+    args.learning_starts = args.learning_starts or (100 if args.quick else 5_000)
+    args.measure = args.measure or (100 if args.quick else 1_000)
+    if args.child is not None:
+        settings = json.loads(args.child)
+        print(json.dumps(measure(settings, args.buffer_size, args.learning_starts, args.measure)))
+        return 0
+    rows = []
+    for settings in configurations(args.quick):
+        if args.only and args.only not in label(settings):
+            continue
+        start = time.time()
+        rows.append(run_child(settings, args))
+        print(
+            f"{label(settings)}: done in {time.time() - start:.0f} s", file=sys.stderr, flush=True
+        )
+    print_report(rows, args)
+    if args.json_out:
+        Path(args.json_out).write_text(json.dumps(rows, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(ROOT))
+    raise SystemExit(main())
