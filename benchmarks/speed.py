@@ -43,6 +43,7 @@ def configurations(quick: bool) -> list[dict]:
     )
     for exploration in ("individual-rules", "joint-rules"):
         runs.append({"learner": "sigma", "horizon": 4, "exploration": exploration})
+    runs.append({"learner": "sigma-delta", "horizon": 4, "exploration": "sequenced"})
     for h in (3, 4, 5):
         runs.append(
             {"learner": "sigma-delta", "horizon": h, "exploration": "sequenced", "statistic": "oh"}
@@ -158,7 +159,7 @@ def print_report(rows: list[dict], args: argparse.Namespace) -> None:
     for row in (r for r in rows if r.get("horizon") == 3 and "error" not in r):
         outside = 1 - row["gradient_share"]
         print(f"- outside gradient steps, {row['label']}: {outside:.0%} (target <= 33%)")
-    for row in (r for r in rows if r.get("horizon") == 4 and r.get("learner") == "sigma"):
+    for row in (r for r in rows if r.get("horizon") == 4 and r.get("learner") != "idqn"):
         if "error" in row:
             continue
         print(

@@ -116,8 +116,8 @@ def load_run(run_dir: Path) -> SavedRun:
             except (ValueError, KeyError, RuntimeError) as error:
                 message = str(error).splitlines()[0] if str(error) else type(error).__name__
                 raise RunError(
-                    f"{path} does not match {run_dir / CONFIG} ({message}); "
-                    "evaluate the run folder the model was trained in"
+                    f"{path} cannot be loaded with the settings of {run_dir / CONFIG} "
+                    f"({message}); evaluate the run folder the model was trained in, unchanged"
                 ) from None
         learners.append(row)
     link_successors(learners)

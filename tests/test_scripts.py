@@ -125,7 +125,13 @@ def test_evaluate_rejects_missing_incomplete_and_mismatched_runs(finished_run, t
     (broken / "config.json").write_text(
         json.dumps({**config, "learner": "sigma", "exploration": "individual-rules"})
     )
-    assert_one_line_error(run("evaluate.py", broken, cwd=cwd, check=False), "does not match")
+    mismatched = run("evaluate.py", broken, cwd=cwd, check=False)
+    assert_one_line_error(mismatched, "cannot be loaded with the settings")
+    (broken / "config.json").write_bytes((run_dir / "config.json").read_bytes())
+    model = broken / "models" / "agent1_t2.zip"
+    model.write_bytes(model.read_bytes()[:2000])  # a truncated file
+    truncated = run("evaluate.py", broken, cwd=cwd, check=False)
+    assert_one_line_error(truncated, "agent1_t2.zip cannot be loaded")
 
 
 @pytest.mark.parametrize(
