@@ -284,6 +284,37 @@ def solution_record(problem: DecPOMDP, horizon: int, solution: Any, seconds: flo
     }
 
 
+# --- sweep and report ---------------------------------------------------------------------------
+
+
+def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
+    from .sweep import add_arguments
+
+    add_arguments(parser)
+
+
+def run_sweep(args: argparse.Namespace) -> int:
+    from .config import ConfigError
+    from .sweep import SweepError, main
+
+    with user_errors(ConfigError, SweepError):
+        return main(args)
+
+
+def add_report_arguments(parser: argparse.ArgumentParser) -> None:
+    from .report import add_arguments
+
+    add_arguments(parser)
+
+
+def run_report(args: argparse.Namespace) -> int:
+    from .config import ConfigError
+    from .report import ReportError, main
+
+    with user_errors(ConfigError, ReportError):
+        return main(args)
+
+
 # --- the parser --------------------------------------------------------------------------------
 
 
@@ -303,6 +334,18 @@ COMMANDS: list[Command] = [
     ),
     Command(
         "solve", "compute the exact optimal policy by enumeration", add_solve_arguments, run_solve
+    ),
+    Command(
+        "sweep",
+        "run every (configuration x seed) of an experiment file, locally or on Dask",
+        add_sweep_arguments,
+        run_sweep,
+    ),
+    Command(
+        "report",
+        "write the thesis-style tables and learning curves of a sweep folder",
+        add_report_arguments,
+        run_report,
     ),
 ]
 

@@ -1,0 +1,343 @@
+"""``sb3-sigma sweep`` end to end on tiny budgets: interrupt and resume, a failing run, Dask."""
+
+import fcntl
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from sb3_sigma.cli import main as cli_main
+from sb3_sigma.sweep import (
+    Progress,
+    load_experiment,
+    parse_assignments,
+    plan_sweep,
+    to_arguments,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+EXPERIMENTS = ROOT / "experiments"
+TINY = """
+problem = "dectiger"
+horizon = 2
+learner = "sigma-delta"
+exploration = "sequenced"
+net = "small"
+iterations = 200
+learning-starts = 50
+buffer-size = 200
+target-update-interval = 50
+eval-interval = 50
+eval-episodes = 20
+final-eval-episodes = 100
+"""
+
+
+def write_experiment(folder: Path, configurations: str, seeds: int = 2, extra: str = "") -> Path:
+    path = folder / "tiny.toml"
+    path.write_text(
+        f'experiment = "tiny"\ntitle = "Tiny test sweep"\nseeds = {seeds}\n\n'
+        f"[settings]\n{TINY}\n[budget.quick]\nlearning-rate = 0.01\nreward-scale = 0.1\n"
+        f"{extra}\n{configurations}"
+    )
+    return path
+
+
+def sweep_command(*args) -> list[str]:
+    return [sys.executable, "-m", "sb3_sigma.cli", "sweep", *map(str, args)]
+
+
+def run_sweep(*args, cwd: Path, timeout: int = 240) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        sweep_command(*args), cwd=cwd, capture_output=True, text=True, timeout=timeout
+    )
+
+
+def manifest(out: Path) -> dict:
+    return json.loads((out / "sweep.json").read_text())
+
+
+def results_mtimes(out: Path) -> dict[str, int]:
+    return {p.parent.name: p.stat().st_mtime_ns for p in out.glob("*/results.json")}
+
+
+# --- the experiment files ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "name, configurations, seeds",
+    [("table6.1", 4, 50), ("table7.1", 2, 50), ("table8.1", 4, 50), ("table9.1", 2, 50),
+     ("table9.3", 10, 10)],
+)  # fmt: skip
+def test_every_thesis_experiment_plans_under_both_budgets(tmp_path, name, configurations, seeds):
+    experiment = load_experiment(EXPERIMENTS / f"{name}.toml")
+    assert len(experiment.configurations) == configurations
+    thesis = plan_sweep(experiment, tmp_path / "t", "thesis")
+    assert len(thesis.runs) == configurations * seeds and thesis.thesis_budget
+    for config in thesis.configs.values():
+        assert config.iterations == 1_000_000 and config.learning_rate == 1e-3
+        assert config.torch_threads == 1 and config.progress is False
+        assert config.log_dir == str(tmp_path / "t")
+    quick = plan_sweep(experiment, tmp_path / "q", "quick", seeds=2)
+    assert not quick.thesis_budget and len(quick.runs) == configurations * 2
+    for spec in quick.runs:
+        config = quick.configs[spec.name]
+        assert config.iterations == 8000 and config.learning_starts == 500
+        assert config.target_update_interval == 500 and config.learning_rate == 0.01
+        assert config.reward_scale == 0.1 and config.name == spec.name
+        assert spec.name == f"{spec.configuration}-s{config.seed}"
+        assert "not the thesis budget" in spec.record["note"].lower()
+
+
+def test_forced_starts_cover_the_five_policies_of_section_9_4(tmp_path):
+    plan = plan_sweep(load_experiment(EXPERIMENTS / "table9.3.toml"), tmp_path, "quick")
+    forced = {(c.net, tuple(c.force_policy)) for c in plan.configs.values()}
+    policies = {("OL", "Li", "Li"), ("Li", "OR", "Li"), ("OL", "Li", "OR"), ("OR", "OL", "Li"),
+                ("Li", "OL", "OR")}  # fmt: skip
+    assert forced == {(net, p) for net in ("small", "large") for p in policies}
+    assert len(plan.runs) == 100  # 10 seeds x 5 policies x 2 nets
+
+
+def test_overrides_reach_train_py_flags(tmp_path):
+    experiment = load_experiment(write_experiment(tmp_path, '[[configuration]]\nname = "a"\n'))
+    overrides = parse_assignments(["memory-size=300", "hidden-sizes=0,7", "epsilon=0.2"])
+    plan = plan_sweep(experiment, tmp_path / "out", overrides=overrides, seeds=1)
+    config = plan.configs["a-s0"]
+    assert config.buffer_size == 300 and config.hidden_sizes == [0, 7] and config.epsilon == 0.2
+    assert to_arguments({"force_policy": ["OL", "Li"], "progress": False}) == [
+        "--force-policy", "OL,Li", "--no-progress",
+    ]  # fmt: skip
+    assert to_arguments({"progress": True}) == []
+
+
+def test_progress_line_counts_and_eta():
+    class Sink:
+        text = ""
+
+        def write(self, text):
+            self.text += text
+
+        def flush(self):
+            pass
+
+        def isatty(self):
+            return False
+
+    sink = Sink()
+    progress = Progress("x", total=6, parallel=2, stream=sink)
+    progress.show(0, [1.0], 0)
+    assert "0/6 done, 1 running, 0 failed, 5 pending" in sink.text and "ETA ?" in sink.text
+    progress.durations = [10.0, 10.0]
+    assert progress.eta_seconds(pending=2, running_ages=[4.0]) == pytest.approx((20 + 6) / 2)
+
+
+# --- bad input: one line, exit 2 ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ("seeds = [1, 2\n", "not valid TOML"),
+        ('colour = "red"\n[[configuration]]\nname = "a"\n', "unknown key(s) colour"),
+        ('[[configuration]]\nname = "a"\nlearning-rat = 0.1\n', "unknown setting 'learning-rat'"),
+        ('[[configuration]]\nname = "a"\nseed = 3\n', "set by the sweep itself"),
+        ('[[configuration]]\nname = "a"\niterations = "many"\n', "--iterations"),
+        ('[[configuration]]\nname = "a"\nlearner = "idqn"\nexploration = "sequenced"\n',
+         "valid combinations are"),
+        ('[[configuration]]\nname = "a/b"\n', "must be letters"),
+        ("seeds = 0\n", "seeds must be"),
+    ],
+)  # fmt: skip
+def test_bad_experiment_files_give_one_line(tmp_path, capsys, text, fragment):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main(["sweep", str(path), "--out", str(tmp_path / "out")])
+    assert exit_info.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("sb3-sigma: error: ")
+    assert fragment in lines[0]
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["missing.toml"], "no experiment file"),
+        (["EXP", "--budget", "huge"], "no budget 'huge'"),
+        (["EXP", "--only", "nope"], "no configuration nope"),
+        (["EXP", "--set", "iterations"], "KEY=VALUE"),
+        (["EXP", "--scheduler", "tcp://127.0.0.1:1"], "--scheduler needs --engine dask"),
+        (["EXP", "--seeds", "0"], "must be at least 1"),
+    ],
+)
+def test_bad_sweep_arguments_give_one_line(tmp_path, capsys, args, fragment):
+    experiment = write_experiment(tmp_path, '[[configuration]]\nname = "a"\n')
+    args = [str(experiment) if a == "EXP" else a for a in args]
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main(["sweep", *args, "--out", str(tmp_path / "out")])
+    assert exit_info.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and fragment in lines[0], lines
+
+
+# --- end to end ---------------------------------------------------------------------------------
+
+
+def test_interrupted_sweep_resumes_without_repeating_work(tmp_path):
+    configurations = (
+        '[[configuration]]\nname = "short"\n\n'
+        '[[configuration]]\nname = "long"\niterations = 800\ncheckpoint-interval = 100\n'
+    )
+    experiment = write_experiment(tmp_path, configurations, seeds=2)
+    out = tmp_path / "out"
+    process = subprocess.Popen(
+        sweep_command(experiment, "--jobs", "2", "--out", out, "--budget", "quick"),
+        cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )  # fmt: skip
+    deadline = time.time() + 150
+    try:
+        while time.time() < deadline and process.poll() is None:
+            finished = results_mtimes(out)
+            resumable = [
+                p.parent for p in out.glob("long-*/checkpoint.pt")
+                if not (p.parent / "results.json").exists()
+            ]  # fmt: skip
+            if finished and resumable:
+                break
+            time.sleep(0.05)
+        assert process.poll() is None, "the sweep ended before it could be interrupted"
+    finally:
+        os.killpg(process.pid, signal.SIGKILL)  # the sweep and its train.py processes
+        process.wait()
+    before = results_mtimes(out)
+    assert 1 <= len(before) < 4
+    interrupted = [name for name in ("long-s0", "long-s1") if name not in before]
+
+    result = run_sweep(experiment, "--jobs", "2", "--out", out, "--budget", "quick", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert f"{len(before)} already finished" in result.stdout
+    after = results_mtimes(out)
+    assert set(after) == {"short-s0", "short-s1", "long-s0", "long-s1"}
+    for name, mtime in before.items():
+        assert after[name] == mtime, f"{name} ran again"
+    record = manifest(out)
+    assert {entry["status"] for entry in record["runs"].values()} == {"finished"}
+    assert any(record["runs"][name].get("resumed") for name in interrupted)
+    for name in after:
+        results = json.loads((out / name / "results.json").read_text())
+        assert results["iterations"] == (800 if name.startswith("long") else 200)
+        assert results["thesis_budget"] is False
+        run_record = json.loads((out / name / "sweep_run.json").read_text())
+        assert run_record["thesis_budget"] is False and run_record["budget"] == "quick"
+        assert "not the thesis budget" in run_record["note"].lower()
+    assert record["thesis_budget"] is False and record["budget"] == "quick"
+
+    again = run_sweep(experiment, "--jobs", "2", "--out", out, "--budget", "quick", cwd=tmp_path)
+    assert again.returncode == 0 and "0 finished now, 4 already finished" in again.stdout
+    assert results_mtimes(out) == after
+
+    other = run_sweep(experiment, "--out", out, "--set", "iterations=300", cwd=tmp_path)
+    assert other.returncode == 2 and "made with other settings" in other.stderr
+
+    report = subprocess.run(
+        [sys.executable, "-m", "sb3_sigma.cli", "report", str(out)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert report.returncode == 0, report.stderr
+    assert "| short | 2 |" in report.stdout and "| long | 2 |" in report.stdout
+    assert (out / "report" / "curves-long.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_sigterm_stops_the_sweep_and_its_runs(tmp_path):
+    configurations = (
+        '[[configuration]]\nname = "long"\niterations = 5000\ncheckpoint-interval = 50\n'
+    )
+    experiment = write_experiment(tmp_path, configurations, seeds=2)
+    out = tmp_path / "out"
+    process = subprocess.Popen(
+        sweep_command(experiment, "--jobs", "2", "--out", out),
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        start_new_session=True,
+    )  # fmt: skip
+    deadline = time.time() + 120
+    while time.time() < deadline and not list(out.glob("long-*/checkpoint.pt")):
+        time.sleep(0.05)
+    process.send_signal(signal.SIGTERM)  # the sweep alone, not its process group
+    stdout, _ = process.communicate(timeout=60)
+    assert process.returncode == 130 and "run the same command again" in stdout
+    for lock in (out / "locks").glob("*.lock"):  # no train.py is left holding a run
+        with open(lock) as handle:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    statuses = {entry["status"] for entry in manifest(out)["runs"].values()}
+    assert statuses <= {"pending", "resumable"} and "resumable" in statuses
+    assert not list(out.glob("*/results.json"))
+
+
+def test_a_failing_run_is_recorded_while_the_others_finish(tmp_path):
+    configurations = (
+        '[[configuration]]\nname = "good"\n\n'
+        '[[configuration]]\nname = "broken"\nproblem = "no/such/problem.dpomdp"\n'
+    )
+    experiment = write_experiment(tmp_path, configurations, seeds=1)
+    out = tmp_path / "out"
+    result = run_sweep(experiment, "--jobs", "2", "--out", out, cwd=tmp_path)
+    assert result.returncode == 1, result.stderr
+    assert "1 finished now" in result.stdout and "1 failed" in result.stdout
+    assert "failed broken-s0" in result.stdout and "no problem" in result.stdout
+    runs = manifest(out)["runs"]
+    assert runs["good-s0"]["status"] == "finished"
+    assert (out / "good-s0" / "results.json").is_file()
+    broken = runs["broken-s0"]
+    assert broken["status"] == "failed" and broken["returncode"] == 2
+    assert "no problem" in broken["error"] and str(tmp_path) in broken["error"]
+    assert "Traceback" not in broken["error"]
+    assert (out / "logs" / "broken-s0.err").is_file()
+    assert manifest(out)["thesis_budget"] is False  # thesis budget name, tiny settings
+
+    again = run_sweep(experiment, "--out", out, cwd=tmp_path)  # failed runs are tried again
+    assert again.returncode == 1 and "1 already finished" in again.stdout
+    assert manifest(out)["runs"]["broken-s0"]["attempts"] == 2
+
+
+def test_dask_sweep_runs_on_a_local_scheduler(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    experiment = write_experiment(tmp_path, '[[configuration]]\nname = "a"\n', seeds=2)
+    out = tmp_path / "out"
+    with (
+        distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+            host="127.0.0.1",
+        ) as cluster,
+        distributed.Client(cluster) as client,
+    ):  # fmt: skip
+        worker_pids = set(client.run(os.getpid).values())
+        result = run_sweep(
+            experiment, "--engine", "dask", "--scheduler", cluster.scheduler_address,
+            "--out", out, "--budget", "quick", cwd=tmp_path,
+        )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    record = manifest(out)
+    assert record["engine"] == "dask"
+    for name in ("a-s0", "a-s1"):
+        entry = record["runs"][name]
+        assert entry["status"] == "finished"
+        assert int(entry["executor"].rsplit(":", 1)[1]) in worker_pids  # ran in a Dask worker
+        assert json.loads((out / name / "results.json").read_text())["iterations"] == 200
+
+
+def test_dask_sweep_reports_an_unreachable_scheduler(tmp_path, capsys, monkeypatch):
+    pytest.importorskip("distributed")
+    monkeypatch.setattr("sb3_sigma.sweep.DASK_CONNECT_TIMEOUT", "1s")
+    experiment = write_experiment(tmp_path, '[[configuration]]\nname = "a"\n', seeds=1)
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main(["sweep", str(experiment), "--engine", "dask", "--scheduler",
+                  "tcp://127.0.0.1:9", "--out", str(tmp_path / "out")])  # fmt: skip
+    assert exit_info.value.code == 2
+    assert "cannot reach the Dask scheduler" in capsys.readouterr().err
