@@ -135,8 +135,14 @@ def _int(text: str) -> int:
 
 
 def add_problem_argument(parser: argparse.ArgumentParser) -> None:
-    """The positional PROBLEM argument shared by every subcommand."""
+    """The positional PROBLEM argument (and ``--lenient``) shared by ``info`` and ``solve``."""
     parser.add_argument("problem", metavar="PROBLEM", help="a built-in name or a .dpomdp file")
+    parser.add_argument(
+        "--lenient",
+        action="store_true",
+        help="skip out-of-range entries and renormalise rows that do not sum to 1, with a "
+        "warning, instead of failing (MADP's example.dpomdp needs it)",
+    )
 
 
 # --- info ------------------------------------------------------------------------------------
@@ -154,7 +160,7 @@ def add_info_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_info(args: argparse.Namespace) -> int:
-    problem = load_problem(args.problem)
+    problem = load_problem(args.problem, strict=not args.lenient)
     print("\n".join(describe_problem(problem)))
     print()
     print("\n".join(size_table(problem, args.horizon)))
@@ -233,7 +239,7 @@ def add_solve_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_solve(args: argparse.Namespace) -> int:
-    problem = load_problem(args.problem, discount=args.discount)
+    problem = load_problem(args.problem, discount=args.discount, strict=not args.lenient)
     limit = {} if args.max_policies is None else {"max_policies": args.max_policies}
     start = time.perf_counter()
     solution = solve(problem, args.horizon, **limit)

@@ -204,3 +204,15 @@ def test_user_errors_helper_in_process(capsys):
     with pytest.raises(ConfigError):
         run_cli(config_main, [])
     assert run_cli(lambda argv: None, []) == 0
+
+
+def test_lenient_flag_loads_madp_example():
+    example = PROBLEMS / "example.dpomdp"
+    if not example.is_file():
+        pytest.skip(f"{example} is absent (the shared MADP problem files are not here)")
+    strict = sb3_sigma("info", str(example))
+    assert "example.dpomdp:" in assert_one_line_error(strict)
+    lenient = sb3_sigma("solve", "--lenient", str(example), "--horizon", "2", "--json")
+    assert lenient.returncode == 0, lenient.stderr
+    assert "UserWarning" in lenient.stderr or "warning" in lenient.stderr.lower()
+    assert json.loads(lenient.stdout)["horizon"] == 2

@@ -8,38 +8,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
+from random_models import random_policy, random_problem
 
 from sb3_sigma.env import DecPOMDPEnv, sample_rows, simulate_returns
-from sb3_sigma.problem import DecPOMDP, dectiger
+from sb3_sigma.problem import dectiger
 
 
-def random_problem(seed: int = 0, n_actions=(2, 3, 2), n_observations=(2, 2, 3), n_states=3):
-    """A random 3-agent Dec-POMDP with unequal action and observation counts."""
-    rng = np.random.default_rng(seed)
-    joint_actions, joint_observations = int(np.prod(n_actions)), int(np.prod(n_observations))
-    return DecPOMDP(
-        name="random3",
-        state_names=[f"s{s}" for s in range(n_states)],
-        action_names=[[f"a{i}{a}" for a in range(A)] for i, A in enumerate(n_actions)],
-        observation_names=[[f"o{i}{o}" for o in range(O)] for i, O in enumerate(n_observations)],
-        b0=rng.dirichlet(np.ones(n_states)),
-        T=rng.dirichlet(np.ones(n_states), size=(n_states, joint_actions)),
-        O=rng.dirichlet(np.ones(joint_observations), size=(joint_actions, n_states)),
-        R=rng.normal(size=(n_states, joint_actions)),
-        discount=0.9,
-    ).validate()
-
-
-def random_joint_policy(problem: DecPOMDP, horizon: int, seed: int = 1):
-    """Stochastic rules [n_aoh_t, A] with Dirichlet rows for every agent and step."""
-    rng = np.random.default_rng(seed)
-    return [
-        [
-            rng.dirichlet(np.ones(A), size=(A * O) ** t)
-            for A, O in zip(problem.n_actions, problem.n_observations, strict=True)
-        ]
-        for t in range(horizon)
-    ]
+def random3():
+    """The shared random 3-agent problem, named "random3" and discounted by 0.9."""
+    return random_problem(discount=0.9, name="random3")
 
 
 def always_listen(horizon: int):
@@ -56,13 +33,13 @@ def trajectory(env: DecPOMDPEnv, seed: int, action_seed: int = 7) -> list:
     return record
 
 
-@pytest.mark.parametrize("problem", [dectiger(), random_problem()], ids=["dectiger", "random3"])
+@pytest.mark.parametrize("problem", [dectiger(), random3()], ids=["dectiger", "random3"])
 def test_parallel_api(problem):
     parallel_api_test(DecPOMDPEnv(problem, horizon=3), num_cycles=20)
 
 
 def test_spaces_and_agents():
-    problem = random_problem()
+    problem = random3()
     env = DecPOMDPEnv(problem, horizon=2)
     assert env.possible_agents == ["agent_0", "agent_1", "agent_2"]
     for i, agent in enumerate(env.possible_agents):
@@ -88,7 +65,7 @@ def test_episode_lasts_horizon_steps_and_terminates():
 
 
 def test_same_seed_same_trajectory():
-    env = DecPOMDPEnv(random_problem(), horizon=5)
+    env = DecPOMDPEnv(random3(), horizon=5)
     first, second = trajectory(env, seed=42), trajectory(env, seed=42)
     assert first == second
     other = [trajectory(env, seed=s) for s in range(10)]  # one may coincide, not all ten
@@ -96,7 +73,7 @@ def test_same_seed_same_trajectory():
 
 
 def test_team_reward_identical_and_from_R():
-    problem = random_problem()
+    problem = random3()
     env = DecPOMDPEnv(problem, horizon=4)
     action_rng = np.random.default_rng(0)
     _, infos = env.reset(seed=5)
@@ -164,13 +141,13 @@ def test_simulate_returns_uses_the_discount():
 
 
 def test_simulate_returns_is_reproducible():
-    policy = random_joint_policy(dectiger(), 3)
+    policy = random_policy(dectiger(), 3, 1)
     first = simulate_returns(dectiger(), policy, 1000, rng=np.random.default_rng(3))
     np.testing.assert_array_equal(first, simulate_returns(dectiger(), policy, 1000, rng=3))
 
 
 def test_simulate_returns_is_fast():
-    policy = random_joint_policy(dectiger(), 3)
+    policy = random_policy(dectiger(), 3, 1)
     simulate_returns(dectiger(), policy, 100, rng=0)
     start = time.perf_counter()
     returns = simulate_returns(dectiger(), policy, 10_000, rng=0)
@@ -187,12 +164,12 @@ def test_simulate_returns_rejects_wrong_rule_shape():
 
 @pytest.mark.parametrize(
     ("problem", "horizon"),
-    [(dectiger(), 3), (dectiger(discount=0.9), 2), (random_problem(), 3)],
+    [(dectiger(), 3), (dectiger(discount=0.9), 2), (random3(), 3)],
     ids=["dectiger-h3", "dectiger-discounted-h2", "random3-h3"],
 )
 def test_simulate_returns_mean_matches_exact_value(problem, horizon):
     policy_module = pytest.importorskip("sb3_sigma.policy")
-    joint_policy = random_joint_policy(problem, horizon)
+    joint_policy = random_policy(problem, horizon, 1)
     exact = policy_module.evaluate(problem, joint_policy)
     returns = simulate_returns(problem, joint_policy, 20_000, rng=11)
     standard_error = returns.std(ddof=1) / np.sqrt(len(returns))

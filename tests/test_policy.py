@@ -2,6 +2,7 @@ import itertools
 
 import numpy as np
 import pytest
+from random_models import random_policy, random_problem
 
 from sb3_sigma.histories import aoh_to_oh, n_aoh
 from sb3_sigma.policy import (
@@ -17,37 +18,11 @@ from sb3_sigma.policy import (
     oh_policy_to_joint_policy,
     with_agent_rules,
 )
-from sb3_sigma.problem import DecPOMDP, dectiger
+from sb3_sigma.problem import dectiger
 from sb3_sigma.statistic import initial_sigma
 
 LI, OL, OR = 0, 1, 2
 OPTIMUM_H3 = 5.1908125
-
-
-def random_problem(seed=0, n_states=3, n_actions=(2, 3, 2), n_observations=(2, 2, 3)):
-    """A random Dec-POMDP whose distributions are Dirichlet draws."""
-    rng = np.random.default_rng(seed)
-    JA, JO = int(np.prod(n_actions)), int(np.prod(n_observations))
-    return DecPOMDP(
-        name=f"random{seed}",
-        state_names=[f"s{k}" for k in range(n_states)],
-        action_names=[[f"a{i}{k}" for k in range(A)] for i, A in enumerate(n_actions)],
-        observation_names=[[f"o{i}{k}" for k in range(O)] for i, O in enumerate(n_observations)],
-        b0=rng.dirichlet(np.ones(n_states)),
-        T=rng.dirichlet(np.ones(n_states), size=(n_states, JA)),
-        O=rng.dirichlet(np.ones(JO), size=(JA, n_states)),
-        R=rng.normal(size=(n_states, JA)),
-    ).validate()
-
-
-def random_policy(problem, horizon, rng):
-    return [
-        [
-            rng.dirichlet(np.ones(A), size=n_aoh(A, O, t))
-            for A, O in zip(problem.n_actions, problem.n_observations, strict=True)
-        ]
-        for t in range(horizon)
-    ]
 
 
 def spec_optimal_oh_policy():

@@ -4,31 +4,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from random_models import random_problem
 
 from sb3_sigma import solve as solve_module
 from sb3_sigma.histories import n_oh
 from sb3_sigma.policy import evaluate, is_equilibrium, oh_policy_to_joint_policy
-from sb3_sigma.problem import DecPOMDP, dectiger
+from sb3_sigma.problem import dectiger
 from sb3_sigma.solve import EnumerationTooLarge, count_policies, format_policy, solve
 
 PROBLEMS = Path(__file__).resolve().parents[2] / "shared" / "problems"
 LI, OL, OR = 0, 1, 2
-
-
-def random_problem(seed, n_states, n_actions, n_observations):
-    """A random Dec-POMDP whose distributions are Dirichlet draws."""
-    rng = np.random.default_rng(seed)
-    JA, JO = int(np.prod(n_actions)), int(np.prod(n_observations))
-    return DecPOMDP(
-        name=f"random{seed}",
-        state_names=[f"s{k}" for k in range(n_states)],
-        action_names=[[f"a{i}{k}" for k in range(A)] for i, A in enumerate(n_actions)],
-        observation_names=[[f"o{i}{k}" for k in range(O)] for i, O in enumerate(n_observations)],
-        b0=rng.dirichlet(np.ones(n_states)),
-        T=rng.dirichlet(np.ones(n_states), size=(n_states, JA)),
-        O=rng.dirichlet(np.ones(JO), size=(JA, n_states)),
-        R=rng.normal(size=(n_states, JA)),
-    ).validate()
 
 
 def all_oh_policies(A, O, horizon):
