@@ -301,7 +301,8 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_sweep(args: argparse.Namespace) -> int:
     from .config import ConfigError
-    from .sweep import SweepError, main
+    from .experiments import SweepError
+    from .sweep import main
 
     with user_errors(ConfigError, SweepError):
         return main(args)

@@ -1,11 +1,9 @@
 """Sweeps: every (configuration x seed) of an experiment file as its own ``train.py`` run.
 
-An experiment file (TOML, ``experiments/table9.1.toml``) names the thesis table it reproduces,
-the seeds, the ``train.py`` settings shared by every configuration (``[settings]``), the budgets
-(``[budget.thesis]``, ``[budget.quick]``), and one ``[[configuration]]`` per column of the thesis's
-table with the thesis's numbers beside it (SPEC section 6). Keys are ``train.py`` flags without
-the dashes (``learning-rate`` or ``learning_rate``); precedence, lowest first: ``[settings]``,
-the configuration, the budget, ``--set KEY=VALUE`` on the command line.
+The experiment file (``experiments/*.toml``: configurations, seeds, settings, budgets) is read
+and checked by :mod:`sb3_sigma.experiments`. This module plans a sweep (:func:`plan_sweep`),
+executes its runs (:func:`run_sweep`), records them in the manifest and shows the progress; it
+is the ``sb3-sigma sweep`` command.
 
 Every run is ``python train.py ... --log-dir OUT --name <configuration>-s<seed> --torch-threads 1
 --no-progress`` in a subprocess, so a run of a sweep is exactly a run a researcher could start by
@@ -27,11 +25,8 @@ import argparse
 import contextlib
 import datetime as _dt
 import fcntl
-import functools
-import importlib.util
 import json
 import os
-import re
 import shutil
 import signal
 import socket
@@ -45,37 +40,30 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - Python 3.10
-    import tomli as tomllib
-
 from .config import ConfigError, RunConfig
-from .problem import BUILT_IN
+
+# load_experiment and SweepError are re-exported: ``from sb3_sigma.sweep import load_experiment,
+# plan_sweep, run_sweep`` (README) keeps working.
+from .experiments import (
+    Experiment,
+    SweepError,
+    _argument_text,
+    budget_text,
+    is_thesis_budget,
+    load_experiment,
+    parse_assignments,
+    parse_run_config,
+    resolve_settings,
+    to_arguments,
+    train_script,
+)
 
 MANIFEST = "sweep.json"
 ENGINES = ("local", "dask")
 RUN_RECORD = "sweep_run.json"
 RESULTS = "results.json"
 CHECKPOINT = "checkpoint.pt"
-
-#: Settings a sweep sets itself for every run; an experiment file may not name them.
-MANAGED = ("seed", "log_dir", "name", "torch_threads", "progress", "resume")
-
-#: The settings that make up a run's cost and learning dynamics: a run has the thesis's budget
-#: only when all of them have the thesis's values (the ``train.py`` defaults).
-BUDGET_KEYS = (
-    "iterations", "learning_rate", "batch_size", "buffer_size", "learning_starts",
-    "target_update_interval", "epsilon", "gamma", "loss", "max_grad_norm", "reward_scale",
-    "eval_interval", "eval_episodes", "final_eval_episodes",
-)  # fmt: skip
-
 NOT_THESIS_NOTE = "NOT the thesis budget (SPEC section 3): numbers are not comparable one to one"
-EXPERIMENT_KEYS = {"experiment", "title", "seeds", "first_seed", "settings", "budget"}
-EXPERIMENT_KEYS |= {"configuration", "group", "description"}
-CONFIGURATION_KEYS = {"name", "group", "thesis", "description"}
-THESIS_KEYS = {"mean", "std", "optimal", "runs", "source"}
-NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 ERROR_TAIL_LINES = 15
 #: How long to try to reach a Dask scheduler before giving up.
 DASK_CONNECT_TIMEOUT = "20s"
@@ -85,375 +73,12 @@ STOP_SIGNALS = (-signal.SIGINT, -signal.SIGTERM)
 STOP_GRACE_SECONDS = 10.0
 
 
-class SweepError(ValueError):
-    """A sweep folder that is missing, in use, or was made with other settings."""
-
-
-# --- the experiment file ----------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ThesisResult:
-    """The thesis's numbers for one configuration (SPEC section 6).
-
-    :param mean: mean final reward over the runs.
-    :param std: its standard deviation over the runs.
-    :param optimal: runs that found the optimal policy.
-    :param runs: number of runs (50 in every thesis table).
-    :param source: where the numbers are printed, e.g. ``"Table 9.1"``.
-    """
-
-    mean: float
-    std: float
-    optimal: int
-    runs: int = 50
-    source: str = ""
-
-
-@dataclass(frozen=True)
-class Configuration:
-    """One column of a thesis table: a name, optional group, its own settings, the thesis's row.
-
-    :param name: folder-safe name; its runs are ``<name>-s<seed>``.
-    :param settings: ``train.py`` settings by argparse destination (``learning_rate``).
-    :param group: configurations of a group are also reported together (Table 9.3: every forced
-        start of one net).
-    :param thesis: the thesis's numbers, when it has some for this configuration.
-    """
-
-    name: str
-    settings: dict[str, Any]
-    group: str | None = None
-    thesis: ThesisResult | None = None
-    description: str = ""
-
-
-@dataclass(frozen=True)
-class Experiment:
-    """A parsed experiment file.
-
-    :param budgets: budget name -> settings; ``thesis`` (the ``train.py`` defaults) always exists.
-    :param groups: group name -> the thesis's numbers for the group (or ``None``).
-    """
-
-    name: str
-    title: str
-    path: str
-    seeds: tuple[int, ...]
-    settings: dict[str, Any]
-    budgets: dict[str, dict[str, Any]]
-    configurations: tuple[Configuration, ...]
-    groups: dict[str, ThesisResult | None] = field(default_factory=dict)
-    description: str = ""
-
-
-def load_experiment(path: str | Path) -> Experiment:
-    """Read and check an experiment file.
-
-    :raises ConfigError: unreadable TOML, unknown keys, bad names or values; one line, naming
-        the file.
-    """
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"no experiment file {path}; see experiments/*.toml") from None
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path}: not valid TOML ({error})") from None
-    where = str(path)
-    _reject_unknown(data, EXPERIMENT_KEYS, where)
-    name = _string(data, "experiment", where, default=path.stem)
-    _check_name(name, f"{where}: experiment")
-    seeds = _seeds(data, where)
-    settings = _settings(data.get("settings", {}), f"{where} [settings]")
-    budgets_table = data.get("budget", {})
-    if not isinstance(budgets_table, dict):
-        raise ConfigError(f"{where}: [budget] must be a table of budgets")
-    budgets: dict[str, dict[str, Any]] = {"thesis": {}}  # the train.py defaults
-    for budget, table in budgets_table.items():
-        _check_name(budget, f"{where}: budget")
-        budgets[budget] = _settings(table, f"{where} [budget.{budget}]")
-    groups = _groups(data.get("group", []), where)
-    entries = data.get("configuration", [])
-    if not isinstance(entries, list) or not entries:
-        raise ConfigError(f"{where}: needs at least one [[configuration]]")
-    configurations = tuple(_configuration(entry, groups, where) for entry in entries)
-    names = [c.name for c in configurations]
-    duplicates = sorted({n for n in names if names.count(n) > 1})
-    if duplicates:
-        raise ConfigError(f"{where}: configuration name(s) used twice: {', '.join(duplicates)}")
-    return Experiment(
-        name=name,
-        title=_string(data, "title", where, default=name),
-        path=str(path.resolve()),
-        seeds=seeds,
-        settings=settings,
-        budgets=budgets,
-        configurations=configurations,
-        groups=groups,
-        description=_string(data, "description", where, default=""),
-    )
-
-
-def _reject_unknown(table: dict, allowed: set[str], where: str) -> None:
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise ConfigError(
-            f"{where}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(allowed))}"
-        )
-
-
-def _string(table: dict, key: str, where: str, default: str) -> str:
-    value = table.get(key, default)
-    if not isinstance(value, str):
-        raise ConfigError(f"{where}: {key} must be a string, got {value!r}")
-    return value
-
-
-def _check_name(name: Any, where: str) -> None:
-    if not isinstance(name, str) or not NAME_PATTERN.match(name):
-        raise ConfigError(
-            f"{where} name {name!r} must be letters, digits, '.', '_' or '-' (it names folders)"
-        )
-
-
-def _seeds(data: dict, where: str) -> tuple[int, ...]:
-    seeds, first = data.get("seeds", 50), data.get("first_seed", 0)
-    if not isinstance(first, int) or isinstance(first, bool) or first < 0:
-        raise ConfigError(f"{where}: first_seed must be a non-negative integer, got {first!r}")
-    if isinstance(seeds, int) and not isinstance(seeds, bool) and seeds >= 1:
-        return tuple(range(first, first + seeds))
-    if (
-        isinstance(seeds, list)
-        and seeds
-        and all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds)
-        and len(set(seeds)) == len(seeds)
-    ):
-        return tuple(seeds)
-    raise ConfigError(
-        f"{where}: seeds must be a count (>= 1) or a list of distinct non-negative integers, "
-        f"got {seeds!r}"
-    )
-
-
-def _thesis(value: Any, where: str) -> ThesisResult:
-    if not isinstance(value, dict):
-        raise ConfigError(f"{where}: thesis must be a table {{mean, std, optimal, runs}}")
-    _reject_unknown(value, THESIS_KEYS, where)
-    try:
-        return ThesisResult(
-            mean=float(value["mean"]),
-            std=float(value["std"]),
-            optimal=int(value["optimal"]),
-            runs=int(value.get("runs", 50)),
-            source=str(value.get("source", "")),
-        )
-    except KeyError as missing:
-        raise ConfigError(f"{where}: thesis needs {missing.args[0]}") from None
-    except (TypeError, ValueError):
-        raise ConfigError(f"{where}: thesis numbers must be numbers, got {value!r}") from None
-
-
-def _groups(entries: Any, where: str) -> dict[str, ThesisResult | None]:
-    if not isinstance(entries, list):
-        raise ConfigError(f"{where}: groups are [[group]] tables")
-    groups: dict[str, ThesisResult | None] = {}
-    for entry in entries:
-        if not isinstance(entry, dict):
-            raise ConfigError(f"{where}: groups are [[group]] tables")
-        _reject_unknown(entry, {"name", "thesis", "description"}, f"{where} [[group]]")
-        name = entry.get("name")
-        _check_name(name, f"{where}: group")
-        thesis = entry.get("thesis")
-        groups[name] = None if thesis is None else _thesis(thesis, f"{where} group {name}")
-    return groups
-
-
-def _configuration(entry: Any, groups: dict, where: str) -> Configuration:
-    if not isinstance(entry, dict):
-        raise ConfigError(f"{where}: configurations are [[configuration]] tables")
-    name = entry.get("name")
-    _check_name(name, f"{where}: configuration")
-    here = f"{where} configuration {name}"
-    group = entry.get("group")
-    if group is not None and group not in groups:
-        raise ConfigError(f"{here}: group {group!r} has no [[group]] entry")
-    thesis = entry.get("thesis")
-    description = entry.get("description", "")
-    settings = {k: v for k, v in entry.items() if k not in CONFIGURATION_KEYS}
-    return Configuration(
-        name=name,
-        settings=_settings(settings, here),
-        group=group,
-        thesis=None if thesis is None else _thesis(thesis, here),
-        description=str(description),
-    )
-
-
-# --- from settings to train.py arguments -------------------------------------------------------
-
-
-def train_script() -> Path:
-    """``train.py`` of this checkout (the package is installed editable from the repository).
-
-    :raises SweepError: no ``train.py`` beside the package.
-    """
-    script = Path(__file__).resolve().parents[1] / "train.py"
-    if not script.is_file():
-        raise SweepError(
-            f"no {script}: sweeps run train.py from the repository checkout; install the "
-            "package with pip install -e . from the repository"
-        )
-    return script
-
-
-@functools.lru_cache(maxsize=1)
-def _train_parser() -> argparse.ArgumentParser:
-    spec = importlib.util.spec_from_file_location("_sb3_sigma_train_script", train_script())
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.build_parser()
-
-
-@functools.lru_cache(maxsize=1)
-def _flags() -> dict[str, argparse.Action]:
-    """Every spelling of a ``train.py`` flag (``learning-rate``, ``learning_rate``, aliases)."""
-    actions: dict[str, argparse.Action] = {}
-    for action in _train_parser()._actions:
-        if not action.option_strings or action.dest == "help":
-            continue
-        actions[action.dest] = action
-        for option in action.option_strings:
-            actions[option.lstrip("-")] = action
-            actions[option.lstrip("-").replace("-", "_")] = action
-    return actions
-
-
-def _settings(table: Any, where: str) -> dict[str, Any]:
-    """Check a table of ``train.py`` settings; keys become argparse destinations."""
-    if not isinstance(table, dict):
-        raise ConfigError(f"{where}: expected a table of train.py settings, got {table!r}")
-    flags = _flags()
-    settings: dict[str, Any] = {}
-    for key, value in table.items():
-        action = flags.get(key)
-        if action is None:
-            raise ConfigError(
-                f"{where}: unknown setting {key!r}; settings are train.py flags (see "
-                "python train.py --help), e.g. learning-rate = 0.01"
-            )
-        if action.dest in MANAGED:
-            raise ConfigError(f"{where}: {key} is set by the sweep itself; remove it")
-        if isinstance(value, dict):
-            raise ConfigError(f"{where}: {key} must be a value, not a table")
-        settings[action.dest] = value
-    return settings
-
-
-def parse_assignments(assignments: Sequence[str]) -> dict[str, str]:
-    """``--set KEY=VALUE`` pairs as settings (values stay text, parsed as ``train.py`` would).
-
-    :raises ConfigError: no ``=``, unknown or managed key.
-    """
-    table = {}
-    for text in assignments:
-        key, equals, value = text.partition("=")
-        if not equals or not key.strip():
-            raise ConfigError(f"--set expects KEY=VALUE, got {text!r}")
-        table[key.strip().lstrip("-")] = value.strip()
-    return _settings(table, "--set")
-
-
-def _argument_text(value: Any) -> str:
-    if isinstance(value, list):
-        return ",".join(str(item) for item in value)
-    return str(value)
-
-
-def to_arguments(settings: dict[str, Any]) -> list[str]:
-    """``train.py`` flags for settings, in the parser's order, e.g. ``["--iterations", "500"]``."""
-    arguments: list[str] = []
-    for action in _train_parser()._actions:
-        if action.dest not in settings:
-            continue
-        value = settings[action.dest]
-        flag = action.option_strings[0]
-        if action.nargs == 0:  # store_true / store_false
-            if not isinstance(value, bool):
-                raise ConfigError(f"{flag} is a switch: give true or false, got {value!r}")
-            if value == action.const:
-                arguments.append(flag)
-            continue
-        arguments += [flag, _argument_text(value)]
-    return arguments
-
-
-def parse_run_config(arguments: list[str], where: str) -> RunConfig:
-    """The run config ``train.py`` would build from these flags, validated.
-
-    :raises ConfigError: a flag ``train.py`` would reject, with ``where`` in front.
-    """
-    from .cli import UsageError
-
-    try:
-        namespace = _train_parser().parse_args(arguments)
-        settings = {k: v for k, v in vars(namespace).items() if k != "resume"}
-        return RunConfig(**settings).validate()
-    except (UsageError, ConfigError) as error:
-        message = str(error).replace(" (see 'train.py --help')", "")
-        raise ConfigError(f"{where}: {message}") from None
-
-
-def _absolute_problem(settings: dict[str, Any]) -> dict[str, Any]:
-    """Problem files by absolute path: runs may start in another folder or on another machine."""
-    problem = settings.get("problem")
-    if isinstance(problem, str) and problem not in BUILT_IN:
-        settings = {**settings, "problem": str(Path(problem).expanduser().resolve())}
-    return settings
-
-
-def resolve_settings(
-    experiment: Experiment,
-    configuration: Configuration,
-    budget: str,
-    overrides: dict[str, Any] | None = None,
-) -> dict[str, Any]:
-    """One configuration's settings under a budget: ``[settings]`` < configuration < budget <
-    overrides."""
-    if budget not in experiment.budgets:
-        raise ConfigError(
-            f"{experiment.path}: no budget {budget!r}; it has {', '.join(experiment.budgets)}"
-        )
-    merged = {
-        **experiment.settings,
-        **configuration.settings,
-        **experiment.budgets[budget],
-        **(overrides or {}),
-    }
-    return _absolute_problem(merged)
-
-
-def is_thesis_budget(config: RunConfig) -> bool:
-    """Whether every cost and dynamics setting has the thesis's value (SPEC section 3)."""
-    thesis = RunConfig()
-    return all(getattr(config, key) == getattr(thesis, key) for key in BUDGET_KEYS)
-
-
-def budget_text(budget: str, thesis_budget: bool) -> str:
-    """How outputs name a budget: only the thesis's own settings are called the thesis budget."""
-    if thesis_budget:
-        return "thesis budget"
-    if budget == "thesis":
-        return "thesis budget with changed settings: NOT the thesis budget"
-    return f"{budget} budget: NOT the thesis budget"
+# --- the plan ---------------------------------------------------------------------------------
 
 
 def default_checkpoint_interval(config: RunConfig) -> int:
     """Ten checkpoints per run: a stopped sweep loses at most a tenth of a run's work."""
     return max(1, config.iterations // 10)
-
-
-# --- the plan ---------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)

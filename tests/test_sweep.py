@@ -12,13 +12,8 @@ from pathlib import Path
 import pytest
 
 from sb3_sigma.cli import main as cli_main
-from sb3_sigma.sweep import (
-    Progress,
-    load_experiment,
-    parse_assignments,
-    plan_sweep,
-    to_arguments,
-)
+from sb3_sigma.experiments import load_experiment, parse_assignments, to_arguments
+from sb3_sigma.sweep import Progress, plan_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = ROOT / "experiments"
