@@ -42,8 +42,8 @@ from .problem import DecPOMDP, load_problem
 from .statistic import SigmaTracker, sigma_sequence
 
 CHECKPOINT = "checkpoint.pt"
-_EMPTY = np.zeros(0, dtype=np.float32)
 MODELS = "models"
+_EMPTY = np.zeros(0, dtype=np.float32)
 
 #: Published optimal values of the built-in Dec-Tiger, undiscounted (SPEC section 1).
 DECTIGER_OPTIMUM = {1: -2.0, 2: -4.0, 3: 5.190812, 4: 4.8028, 5: 7.0265}
@@ -205,7 +205,8 @@ class Trainer:
     """Trains every learner of one run and writes its run folder.
 
     :param config: the run settings.
-    :param run_dir: the run folder (created by :meth:`create` or reopened by :meth:`resume`).
+    :param run_dir: the run folder (see :func:`sb3_sigma.runs.create_run` and
+        :func:`sb3_sigma.runs.resume_run`, which also write and check its config).
     """
 
     def __init__(self, config: RunConfig, run_dir: Path) -> None:
@@ -246,6 +247,7 @@ class Trainer:
         self.optimum = known_optimum(problem, h)
         self.iteration = 0
         self.force_ended_at: int | None = None if self.forced else 0
+        self.force_reached: bool | None = None
         self.loss_sums = np.zeros((n, h))
         self.loss_counts = 0
         self.history: list[dict] = []
@@ -438,7 +440,7 @@ class Trainer:
         state = {
             "iteration": self.iteration,
             "force_ended_at": self.force_ended_at,
-            "force_reached": getattr(self, "force_reached", None),
+            "force_reached": self.force_reached,
             "learners": [
                 [
                     {
