@@ -26,8 +26,8 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import BaseBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
-#: Writes a batch of context rows into the zeroed float32 array slice it is given.
-Fill = Callable[[np.ndarray], None]
+from wrappers.views import Fill
+
 #: Builds network inputs from (history indices, sigma writer, rules writer) of a batch.
 FeatureFn = Callable[[np.ndarray, Fill | None, Fill | None], np.ndarray]
 

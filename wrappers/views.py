@@ -32,6 +32,9 @@ from sb3_sigma.histories import aoh_encoding, extend_aoh, n_joint_aoh, n_joint_o
 from sb3_sigma.problem import DecPOMDP
 from sb3_sigma.statistic import SigmaTracker
 
+#: Writes a batch of context rows into the zeroed float32 array slice it is given.
+Fill = Callable[[np.ndarray], None]
+
 
 class AgentTimestepView(gym.Env):
     """The decision of agent ``agent`` at timestep ``t`` as a single-agent environment.
@@ -83,6 +86,7 @@ class AgentTimestepView(gym.Env):
         self.action_space = spaces.Discrete(A)
         self.joint_policy = uniform_policy(problem, horizon, deterministic=statistic == "oh")
         self._sim = DecPOMDPEnv(problem, horizon)
+        self._successor_view: AgentTimestepView | None = None
 
     @property
     def n_histories(self) -> int:
@@ -149,6 +153,15 @@ class AgentTimestepView(gym.Env):
         obs = self._observation(self.t, self._previous, self._sigma)
         return obs, reward, True, False, info
 
+    def _successor(self) -> AgentTimestepView:
+        """The view of (i, t+1), whose input ``step`` reports as ``successor_observation``."""
+        if self._successor_view is None:
+            self._successor_view = AgentTimestepView(
+                self.problem, self.horizon, self.agent, self.t + 1,
+                self.sees_sigma, self.sees_rules, self.statistic,
+            )  # fmt: skip
+        return self._successor_view
+
     def _sample_actions(self, step: int) -> np.ndarray:
         rules = self.joint_policy[step]
         return np.array(
@@ -168,27 +181,11 @@ class AgentTimestepView(gym.Env):
         return float(rewards[names[0]])
 
     def _observation(self, step: int, histories: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-        view = (
-            self
-            if step == self.t
-            else AgentTimestepView(
-                self.problem,
-                self.horizon,
-                self.agent,
-                step,
-                self.sees_sigma,
-                self.sees_rules,
-                self.statistic,
-            )
-        )
+        view = self if step == self.t else self._successor()
         rules = (
             flat_rules(self.joint_policy[step], view.problem.n_agents) if view.sees_rules else None
         )
         return view.features(histories[[self.agent]], sigma.reshape(1, -1), rules)[0]
-
-
-#: Writes a batch of context rows into the float32 array slice it is given.
-Fill = Callable[[np.ndarray], None]
 
 
 def _fill(target: np.ndarray, source: np.ndarray | Fill) -> None:
