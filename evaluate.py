@@ -15,7 +15,6 @@ import numpy as np
 
 from sb3_sigma.cli import ArgumentParser, non_negative_int, positive_int, run_cli
 from sb3_sigma.config import ConfigError
-from sb3_sigma.trainer import RunError
 
 PROG = "evaluate.py"
 
@@ -75,4 +74,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from sb3_sigma.trainer import RunError  # here, so that importing this script stays light
+
     raise SystemExit(run_cli(main, extra_errors=(ConfigError, RunError), prog=PROG))

@@ -25,7 +25,6 @@ from sb3_sigma.config import (
     ConfigError,
     RunConfig,
 )
-from sb3_sigma.trainer import RunError
 
 PROG = "train.py"
 DEFAULTS = RunConfig()
@@ -135,4 +134,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from sb3_sigma.trainer import RunError  # here, so that importing this script stays light
+
     raise SystemExit(run_cli(main, extra_errors=(ConfigError, RunError), prog=PROG))
