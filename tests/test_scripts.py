@@ -191,3 +191,12 @@ def test_killed_run_resumes_to_exactly_the_same_numbers(tmp_path):
         assert resumed[key] == whole[key], key
     finished = run("train.py", "--resume", tmp_path / "runs" / "killed", cwd=tmp_path, check=False)
     assert_one_line_error(finished, "already finished")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    curves = []
+    for name in ("whole", "killed"):
+        events = EventAccumulator(str(tmp_path / "runs" / name / "tb"))
+        events.Reload()
+        curves.append([(e.step, e.value) for e in events.Scalars("eval/exact_value")])
+    assert [step for step, _ in curves[1]] == list(range(100, 1201, 100))  # no duplicates
+    assert curves[1] == curves[0]
