@@ -115,12 +115,14 @@ class ContextColumn:
         dense = pool_rows >= 0
         if dense.any():
             out[dense] = self.pool[pool_rows[dense], :width]
-        if not dense.all():
-            entries = self.slot_entry[slots]
-            for entry in np.unique(entries[~dense]):
-                values, index = self.sparse[int(entry)]
-                keep = index < width
-                out[np.ix_(np.flatnonzero(entries == entry), index[keep])] = values[keep]
+        rows = np.flatnonzero(~dense)
+        if len(rows):  # one scatter for all sparse rows of the batch
+            parts = [self.sparse[int(entry)] for entry in self.slot_entry[slots[rows]]]
+            index = np.concatenate([i for _, i in parts])
+            values = np.concatenate([v for v, _ in parts])
+            at = np.repeat(rows, [len(i) for _, i in parts])
+            keep = index < width
+            out[at[keep], index[keep]] = values[keep]
 
     @property
     def nbytes(self) -> int:
