@@ -16,7 +16,7 @@ from wrappers.views import AgentTimestepView
 from .config import ConfigError, RunConfig
 from .dqn import NextStepDQN, link_successors
 from .problem import DecPOMDP, load_problem
-from .trainer import CHECKPOINT, MODELS, RunError, Trainer, build_views, plan_episode
+from .trainer import CHECKPOINT, MODELS, RunError, Trainer, build_views, greedy_policy
 
 CONFIG = "config.json"
 RESULTS = "results.json"
@@ -89,7 +89,7 @@ class SavedRun:
     learners: list[list[NextStepDQN]]
 
     def greedy_policy(self) -> list[list[np.ndarray]]:
-        return plan_episode(self.problem, self.views, self.learners, None, None).rules
+        return greedy_policy(self.problem, self.views, self.learners)
 
 
 def load_run(run_dir: Path) -> SavedRun:

@@ -137,6 +137,15 @@ def plan_episode(
     return Plan(rules, sigmas, rule_rows)
 
 
+def greedy_policy(
+    problem: DecPOMDP,
+    views: Sequence[Sequence[AgentTimestepView]],
+    learners: Sequence[Sequence[NextStepDQN]],
+) -> list[list[np.ndarray]]:
+    """The greedy joint policy of the networks (no exploration), ``rules[t][i]``."""
+    return plan_episode(problem, views, learners, None, None).rules
+
+
 def known_optimum(problem: DecPOMDP, horizon: int) -> float | None:
     """The optimal value when it is published (built-in Dec-Tiger) or cheap to compute."""
     builtin_dectiger = problem.name == "dectiger" and problem.source == "built-in"
@@ -319,7 +328,7 @@ class Trainer:
 
     # -------------------------------------------------------------------------------- evaluation
     def greedy_policy(self) -> list[list[np.ndarray]]:
-        return plan_episode(self.problem, self.views, self.learners, None, None).rules
+        return greedy_policy(self.problem, self.views, self.learners)
 
     def evaluate(self, episodes: int) -> dict:
         """Exact value and simulated mean of the greedy joint policy."""
