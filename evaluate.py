@@ -1,79 +1,10 @@
-"""Evaluate a finished run: load its SB3 models, rebuild the greedy joint policy and report it.
+"""Evaluate a finished run: ``python evaluate.py RUN_DIR``, see ``--help``.
 
-    python evaluate.py runs/<name> [--episodes 10000] [--seed 0] [--json]
-
-Prints the mean reward over the simulated episodes, the exact value, whether the policy is optimal
-(when the optimum is known or computable) and an equilibrium, and each agent's policy.
+A thin shim: the program is :mod:`sb3_sigma.evaluate` (also ``python -m sb3_sigma.evaluate``).
 """
 
-from __future__ import annotations
-
-import json
-from collections.abc import Sequence
-
-import numpy as np
-
-from sb3_sigma.cli import ArgumentParser, non_negative_int, positive_int, run_cli
-from sb3_sigma.config import ConfigError
-
-PROG = "evaluate.py"
-
-
-def build_parser() -> ArgumentParser:
-    p = ArgumentParser(prog=PROG, description=__doc__.split("\n")[0])
-    p.add_argument("run_dir", metavar="RUN_DIR", help="a run folder written by train.py")
-    p.add_argument("--episodes", type=positive_int, default=10_000, help="(%(default)s)")
-    p.add_argument("--seed", type=non_negative_int, default=0, help="simulation seed (%(default)s)")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    return p
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    from sb3_sigma.policy import aoh_rules_to_oh_policy
-    from sb3_sigma.runs import load_run
-    from sb3_sigma.solve import format_policy
-    from sb3_sigma.trainer import evaluate_policy, known_optimum
-
-    run = load_run(args.run_dir)
-    problem, horizon = run.problem, run.config.horizon
-    policy = run.greedy_policy()
-    optimum = known_optimum(problem, horizon)
-    result = evaluate_policy(
-        problem, policy, args.episodes, optimum, np.random.default_rng(args.seed)
-    )
-    oh_policies = [
-        aoh_rules_to_oh_policy(
-            [np.argmax(policy[t][i], axis=1) for t in range(horizon)],
-            problem.n_actions[i],
-            problem.n_observations[i],
-        )
-        for i in range(problem.n_agents)
-    ]
-    texts = [format_policy(problem, oh_policies, i) for i in range(problem.n_agents)]
-    if args.json:
-        payload = {
-            "run": str(args.run_dir),
-            "episodes": args.episodes,
-            **result,
-            "optimum": optimum,
-            "policy": {f"agent_{i}": text.splitlines() for i, text in enumerate(texts)},
-        }
-        print(json.dumps(payload))
-        return 0
-    print(f"run:          {args.run_dir}")
-    print(f"mean reward:  {result['mean_reward']:.4f} (std {result['std_reward']:.3f}, "
-          f"{args.episodes} episodes, seed {args.seed})")  # fmt: skip
-    print(f"exact value:  {result['exact_value']:.6f}")
-    optimal = "unknown" if result["optimal"] is None else ("yes" if result["optimal"] else "no")
-    print(f"optimal:      {optimal}" + ("" if optimum is None else f" (optimum {optimum:.6f})"))
-    print(f"equilibrium:  {'yes' if result['equilibrium'] else 'no'}")
-    for i, text in enumerate(texts):
-        print(f"\nagent {i}:\n{text}")
-    return 0
-
+from sb3_sigma.console import run_program
+from sb3_sigma.evaluate import main
 
 if __name__ == "__main__":
-    from sb3_sigma.trainer import RunError  # here, so that importing this script stays light
-
-    raise SystemExit(run_cli(main, extra_errors=(ConfigError, RunError), prog=PROG))
+    raise SystemExit(run_program(main, "evaluate.py"))

@@ -61,10 +61,10 @@ def label(settings: dict) -> str:
 
 def measure(settings: dict, buffer_size: int, learning_starts: int, iterations: int) -> dict:
     """Run in the child process: fill the memory while training, then time ``iterations``."""
-    from sb3_sigma.config import RunConfig
-    from sb3_sigma.dqn import NextStepDQN
-    from sb3_sigma.memory import LearnerReplayBuffer
-    from sb3_sigma.trainer import Trainer
+    from sb3_sigma.learning.config import RunConfig
+    from sb3_sigma.learning.dqn import NextStepDQN
+    from sb3_sigma.learning.replay import LearnerReplayBuffer
+    from sb3_sigma.learning.trainer import Trainer
 
     clock = {"train": 0.0, "sample": 0.0}
 

@@ -1,137 +1,29 @@
-"""The ``sb3-sigma`` command line: ``info`` and ``solve`` (more subcommands plug in the same way).
+"""The ``sb3-sigma`` command line: ``info``, ``solve``, ``sweep`` and ``report``.
 
 Every subcommand is one :class:`Command` in :data:`COMMANDS`: a name, a one-line help, a function
 adding its arguments to an ``argparse`` parser and a function running it on the parsed namespace.
-To add ``sweep`` or ``report``, write those two functions and append a :class:`Command`; import
-heavy modules (torch, Stable-Baselines3) inside the run function so ``info`` stays fast.
-
-User errors (see :data:`USER_ERRORS`) are reported as ONE line ``sb3-sigma: error: <message>`` on
-stderr with exit status 2, never a traceback. Scripts such as ``train.py`` reuse the same policy::
-
-    from sb3_sigma.cli import run_cli
-
-    def main(argv=None) -> int: ...
-
-    if __name__ == "__main__":
-        raise SystemExit(run_cli(main, extra_errors=(ConfigError,)))
+Heavy modules (torch, Stable-Baselines3) are imported inside the run functions so that ``info``
+stays fast. Errors follow :mod:`sb3_sigma.console`: one line, exit status 2.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from .dpomdp import DpomdpError
-from .histories import decode_oh, n_aoh, n_oh
-from .problem import DecPOMDP, ProblemError, load_problem
-from .solve import EnumerationTooLarge, format_policy, solve
+from .console import ArgumentParser, discount_factor, non_negative_int, positive_int, run_cli
+from .core.histories import decode_oh, n_aoh, n_oh
+from .core.problem import DecPOMDP
+from .core.problems import load_problem
+from .core.solve import DEFAULT_MAX_POLICIES, check_enumeration, format_policy, solve
 
 PROG = "sb3-sigma"
 DEFAULT_INFO_HORIZON = 4
-
-
-class UsageError(Exception):
-    """A bad command line: unknown flag, missing argument, or a flag value out of range."""
-
-
-USER_ERRORS: tuple[type[BaseException], ...] = (
-    UsageError,
-    DpomdpError,
-    ProblemError,
-    EnumerationTooLarge,
-    OSError,  # includes FileNotFoundError: unknown problem name or missing file
-)
-"""Exceptions that are the user's doing and get one error line instead of a traceback.
-
-Anything else is a bug in the program and keeps its traceback."""
-
-
-@contextmanager
-def user_errors(*extra: type[BaseException], prog: str = PROG) -> Iterator[None]:
-    """Turn a user error raised in the block into one stderr line and ``SystemExit(2)``.
-
-    A closed output pipe (``sb3-sigma solve ... | head``) exits with status 1 and no message.
-
-    :param extra: further exception types to treat as user errors (e.g. a config error).
-    :param prog: the program name that starts the line.
-    """
-    try:
-        yield
-    except BrokenPipeError:
-        # The reader went away (e.g. "| head"): not an error worth a line; silence the final flush.
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        raise SystemExit(1) from None
-    except (*USER_ERRORS, *extra) as error:
-        message = " ".join(str(error).split()) or type(error).__name__
-        print(f"{prog}: error: {message}", file=sys.stderr)
-        raise SystemExit(2) from None
-
-
-def run_cli(
-    main_fn: Callable[[Sequence[str] | None], int | None],
-    argv: Sequence[str] | None = None,
-    extra_errors: Sequence[type[BaseException]] = (),
-    prog: str = PROG,
-) -> int:
-    """Run a command-line entry point under :func:`user_errors`.
-
-    :param main_fn: parses ``argv`` and does the work; returns an exit status (``None`` = 0).
-    :param argv: the arguments (``None``: ``sys.argv[1:]``).
-    :param extra_errors: further exception types to report as user errors.
-    :param prog: the program name for error lines.
-    :raises SystemExit: status 2 on a user error (``--help`` exits 0 as usual).
-    :return: the exit status of ``main_fn``.
-    """
-    with user_errors(*extra_errors, prog=prog):
-        return main_fn(argv) or 0
-
-
-class ArgumentParser(argparse.ArgumentParser):
-    """An ``argparse`` parser whose errors raise :class:`UsageError` (one line, exit 2)."""
-
-    def error(self, message: str):
-        raise UsageError(f"{message} (see '{self.prog} --help')")
-
-
-def positive_int(text: str) -> int:
-    """An argparse type: an integer of at least 1."""
-    value = _int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
-
-def non_negative_int(text: str) -> int:
-    """An argparse type: an integer of at least 0."""
-    value = _int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be at least 0, got {value}")
-    return value
-
-
-def discount_factor(text: str) -> float:
-    """An argparse type: a discount factor in (0, 1]."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not 0.0 < value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {text}")
-    return value
-
-
-def _int(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
 
 
 def add_problem_argument(parser: argparse.ArgumentParser) -> None:
@@ -235,14 +127,26 @@ def add_solve_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="refuse to enumerate more than N deterministic policies (default: the solver's)",
     )
+    parser.add_argument(
+        "--max-memory", type=float, default=None, metavar="GB",
+        help="refuse when solving would need more (default: the memory available)",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def run_solve(args: argparse.Namespace) -> int:
+    from .learning.footprint import check_memory, solve_footprint
+
     problem = load_problem(args.problem, discount=args.discount, strict=not args.lenient)
-    limit = {} if args.max_policies is None else {"max_policies": args.max_policies}
+    max_policies = DEFAULT_MAX_POLICIES if args.max_policies is None else args.max_policies
+    check_enumeration(problem, args.horizon, max_policies)
+    memory_limit = None if args.max_memory is None else int(args.max_memory * 1e9)
+    check_memory(
+        solve_footprint(problem, args.horizon, max_policies), memory_limit, "solving",
+        "use a smaller --horizon, or raise --max-memory",
+    )  # fmt: skip
     start = time.perf_counter()
-    solution = solve(problem, args.horizon, **limit)
+    solution = solve(problem, args.horizon, max_policies=max_policies)
     seconds = time.perf_counter() - start
     if args.json:
         print(json.dumps(solution_record(problem, args.horizon, solution, seconds)))
@@ -294,32 +198,27 @@ def solution_record(problem: DecPOMDP, horizon: int, solution: Any, seconds: flo
 
 
 def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
-    from .sweep import add_arguments
+    from .experiments.sweep import add_arguments
 
     add_arguments(parser)
 
 
 def run_sweep(args: argparse.Namespace) -> int:
-    from .config import ConfigError
-    from .experiments import SweepError
-    from .sweep import main
+    from .experiments.sweep import main
 
-    with user_errors(ConfigError, SweepError):
-        return main(args)
+    return main(args)
 
 
 def add_report_arguments(parser: argparse.ArgumentParser) -> None:
-    from .report import add_arguments
+    from .experiments.report import add_arguments
 
     add_arguments(parser)
 
 
 def run_report(args: argparse.Namespace) -> int:
-    from .config import ConfigError
-    from .report import ReportError, main
+    from .experiments.report import main
 
-    with user_errors(ConfigError, ReportError):
-        return main(args)
+    return main(args)
 
 
 # --- the parser --------------------------------------------------------------------------------
@@ -377,7 +276,7 @@ def _main(argv: Sequence[str] | None) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """The ``sb3-sigma`` console script."""
-    return run_cli(_main, argv)
+    return run_cli(_main, argv, prog=PROG)
 
 
 if __name__ == "__main__":

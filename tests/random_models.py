@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from sb3_sigma.histories import n_aoh
-from sb3_sigma.problem import DecPOMDP
+from sb3_sigma.core.histories import n_aoh
+from sb3_sigma.core.problem import DecPOMDP
 
 
 def random_problem(

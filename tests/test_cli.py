@@ -182,8 +182,15 @@ def test_help_still_works():
     assert "--max-policies" in result.stdout
 
 
+def test_solve_refuses_what_would_not_fit_in_memory():
+    line = assert_one_line_error(sb3_sigma("solve", "dectiger", "--horizon", "3", "--max-memory",
+                                           "0.0001"))  # fmt: skip
+    assert "solving would need about" in line and "--max-memory" in line
+
+
 def test_user_errors_helper_in_process(capsys):
-    from sb3_sigma.cli import run_cli
+    from sb3_sigma.console import run_cli
+    from sb3_sigma.errors import UserError
 
     def failing_main(argv):
         raise FileNotFoundError("no problem 'x'\nsecond line")
@@ -193,16 +200,21 @@ def test_user_errors_helper_in_process(capsys):
     assert exit_info.value.code == 2
     assert capsys.readouterr().err == "sb3-sigma: error: no problem 'x' second line\n"
 
-    class ConfigError(Exception):
+    class OwnError(UserError):
         pass
 
-    def config_main(argv):
-        raise ConfigError("bad config")
+    def user_main(argv):
+        raise OwnError("bad config")
 
     with pytest.raises(SystemExit):
-        run_cli(config_main, [], extra_errors=(ConfigError,))
-    with pytest.raises(ConfigError):
-        run_cli(config_main, [])
+        run_cli(user_main, [], prog="train.py")
+    assert capsys.readouterr().err == "train.py: error: bad config\n"
+
+    def buggy_main(argv):
+        raise KeyError("a bug keeps its traceback")
+
+    with pytest.raises(KeyError):
+        run_cli(buggy_main, [])
     assert run_cli(lambda argv: None, []) == 0
 
 

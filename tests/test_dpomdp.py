@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sb3_sigma.dpomdp import DpomdpError, parse_dpomdp, read_dpomdp
-from sb3_sigma.problem import dectiger, load_problem
+from sb3_sigma.core.dpomdp import DpomdpError, parse_dpomdp, read_dpomdp
+from sb3_sigma.core.problems import dectiger, load_problem
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "problems"

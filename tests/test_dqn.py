@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_sigma.config import RunConfig
-from sb3_sigma.dqn import NextStepDQN, link_successors
-from sb3_sigma.trainer import Trainer
+from sb3_sigma.learning.config import RunConfig
+from sb3_sigma.learning.dqn import NextStepDQN, link_successors
+from sb3_sigma.learning.trainer import Trainer
 
 
 @pytest.fixture(scope="module")
@@ -24,18 +24,25 @@ def trainer(tmp_path_factory):
     return trainer
 
 
+def dense_inputs(memory, layout, slots):
+    """The inputs built the plain way: every part's dense rows, concatenated by the layout."""
+    t = layout.t
+    sigmas = memory.sigmas[t].gather(slots) if memory.sigmas else None
+    rules = memory.rules[t].gather(slots) if memory.rules else None
+    return layout.encode(memory.histories[slots, layout.agent, t], sigmas, rules)
+
+
 def _expected_loss(trainer, i, t):
     """The squared TD error of Eq. 4.2.1, computed by hand on the learner's next minibatch."""
     learner = trainer.learners[i][t]
     buffer = learner.replay_buffer
     rng = copy.deepcopy(buffer.rng)
     slots = rng.integers(0, trainer.memory.size, size=trainer.config.batch_size)
-    memory, view = trainer.memory, trainer.views[i][t]
-    x = th.from_numpy(view.features(memory.histories[slots, i, t], *memory.step_context(t, slots)))
+    memory = trainer.memory
+    x = th.from_numpy(dense_inputs(memory, trainer.layouts[i][t], slots))
     r = th.from_numpy(memory.rewards[slots, t]).double()
     if t + 1 < trainer.config.horizon:
-        nxt = trainer.views[i][t + 1]
-        x1 = nxt.features(memory.histories[slots, i, t + 1], *memory.step_context(t + 1, slots))
+        x1 = dense_inputs(memory, trainer.layouts[i][t + 1], slots)
         with th.no_grad():
             target = (
                 r + trainer.learners[i][t + 1].q_net_target(th.from_numpy(x1)).max(1)[0].double()
@@ -70,18 +77,18 @@ def test_successor_target_network_is_what_changes_the_target(trainer):
 
 
 def test_history_q_values_equal_the_full_forward_pass(trainer):
-    view, learner = trainer.views[1][2], trainer.learners[1][2]
-    sigma = np.random.default_rng(0).dirichlet(np.ones(view.sigma_size)).astype(np.float32)
-    rules = np.random.default_rng(1).random(view.rule_size).astype(np.float32)
-    x = view.features(
-        np.arange(view.n_histories),
-        np.tile(sigma, (view.n_histories, 1)),
-        np.tile(rules, (view.n_histories, 1)),
+    layout, learner = trainer.layouts[1][2], trainer.learners[1][2]
+    sigma = np.random.default_rng(0).dirichlet(np.ones(layout.sigma_size)).astype(np.float32)
+    rules = np.random.default_rng(1).random(layout.rule_size).astype(np.float32)
+    x = layout.encode(
+        np.arange(layout.n_histories),
+        np.tile(sigma, (layout.n_histories, 1)),
+        np.tile(rules, (layout.n_histories, 1)),
     )
     with th.no_grad():
         full = learner.q_net(th.from_numpy(x))
     shared = learner.history_q_values(
-        th.from_numpy(view.history_table), th.from_numpy(view.context(sigma, rules))
+        th.from_numpy(layout.history_table), th.from_numpy(layout.context(sigma, rules))
     )
     np.testing.assert_allclose(shared.numpy(), full.numpy(), rtol=1e-5, atol=1e-5)
 

@@ -10,8 +10,9 @@ import pytest
 from pettingzoo.test import parallel_api_test
 from random_models import random_policy, random_problem
 
-from sb3_sigma.env import DecPOMDPEnv, sample_rows, simulate_returns
-from sb3_sigma.problem import dectiger
+from sb3_sigma.core.env import DecPOMDPEnv
+from sb3_sigma.core.problems import dectiger
+from sb3_sigma.core.simulate import sample_rows, simulate_returns
 
 
 def random3():
@@ -168,7 +169,7 @@ def test_simulate_returns_rejects_wrong_rule_shape():
     ids=["dectiger-h3", "dectiger-discounted-h2", "random3-h3"],
 )
 def test_simulate_returns_mean_matches_exact_value(problem, horizon):
-    policy_module = pytest.importorskip("sb3_sigma.policy")
+    policy_module = pytest.importorskip("sb3_sigma.core.policy")
     joint_policy = random_policy(problem, horizon, 1)
     exact = policy_module.evaluate(problem, joint_policy)
     returns = simulate_returns(problem, joint_policy, 20_000, rng=11)
@@ -177,7 +178,7 @@ def test_simulate_returns_mean_matches_exact_value(problem, horizon):
 
 
 def test_simulate_returns_of_the_optimal_dectiger_policy():
-    solve_module = pytest.importorskip("sb3_sigma.solve")
+    solve_module = pytest.importorskip("sb3_sigma.core.solve")
     solution = solve_module.solve(dectiger(), 3)
     returns = simulate_returns(dectiger(), solution.joint_policy, 20_000, rng=5)
     standard_error = returns.std(ddof=1) / np.sqrt(len(returns))

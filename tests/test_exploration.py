@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from sb3_sigma.exploration import Exploration, epsilon_soft_rule, one_hot_rule
+from sb3_sigma.core.policy import deterministic_rule
+from sb3_sigma.learning.exploration import Exploration, epsilon_soft_rule
 
 
 def test_epsilon_soft_rule_is_alg5():
@@ -49,7 +50,9 @@ def test_random_rules_are_deterministic_and_cover_actions():
     assert set(np.unique(rule)) == {0.0, 1.0}
     np.testing.assert_array_equal(rule.sum(axis=1), 1.0)
     assert set(rule.argmax(axis=1)) == {0, 1, 2}
-    np.testing.assert_array_equal(exploration.rule(greedy, 3, False, rng), one_hot_rule(greedy, 3))
+    np.testing.assert_array_equal(
+        exploration.rule(greedy, 3, False, rng), deterministic_rule(greedy, 3)
+    )
 
 
 def test_zero_epsilon_is_greedy():

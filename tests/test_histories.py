@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from sb3_sigma.histories import (
+from sb3_sigma.core.histories import (
     aoh_actions,
     aoh_digits,
     aoh_encoding,
@@ -19,7 +19,7 @@ from sb3_sigma.histories import (
     n_oh,
     oh_policy_aohs,
 )
-from sb3_sigma.problem import dectiger
+from sb3_sigma.core.problems import dectiger
 
 A, O = 3, 2  # Dec-Tiger: listen, open-left, open-right; hear-left, hear-right
 LI, OL, OR = 0, 1, 2

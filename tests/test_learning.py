@@ -6,8 +6,8 @@ a larger step size and rewards scaled by 0.02), and runs in well under two minut
 
 import pytest
 
-from sb3_sigma.config import RunConfig
-from sb3_sigma.trainer import Trainer
+from sb3_sigma.learning.config import RunConfig
+from sb3_sigma.learning.trainer import Trainer
 
 
 def test_sigma_delta_dqn_reaches_the_exact_optimum(tmp_path):

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from sb3_sigma.memory import ContextColumn, EpisodeMemory
+from sb3_sigma.learning.replay import ContextColumn, EpisodeMemory
 
 
 def test_context_column_stores_each_distinct_row_once():
@@ -42,11 +42,9 @@ def test_overwritten_rows_are_released():
 
 
 def context(t, memory, slots, width):
-    """The sigma (width 2 or 8) or rule (3 or 18) rows that step_context writes for ``slots``."""
-    out = np.zeros((len(slots), width), dtype=np.float32)
-    sigma_fill, rules_fill = memory.step_context(t, np.array(slots))
-    (sigma_fill if width in (2, 8) else rules_fill)(out)
-    return out
+    """The sigma (width 2 or 8) or rule (3 or 18) rows of step ``t`` stored for ``slots``."""
+    columns = memory.sigmas if width in (2, 8) else memory.rules
+    return columns[t].gather(np.array(slots))
 
 
 def test_gather_into_a_narrower_slice_keeps_the_first_columns():

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from random_models import random_policy, random_problem
 
-from sb3_sigma.histories import aoh_to_oh, n_aoh
-from sb3_sigma.policy import (
+from sb3_sigma.core.histories import aoh_to_oh, n_aoh
+from sb3_sigma.core.policy import (
     aoh_rules_to_oh_policy,
     argmax_lowest,
     best_response,
@@ -18,8 +18,8 @@ from sb3_sigma.policy import (
     oh_policy_to_joint_policy,
     with_agent_rules,
 )
-from sb3_sigma.problem import dectiger
-from sb3_sigma.statistic import initial_sigma
+from sb3_sigma.core.problems import dectiger
+from sb3_sigma.core.statistic import initial_sigma
 
 LI, OL, OR = 0, 1, 2
 OPTIMUM_H3 = 5.1908125

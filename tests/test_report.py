@@ -10,10 +10,15 @@ import numpy as np
 import pytest
 
 from sb3_sigma.cli import main as cli_main
-from sb3_sigma.config import RunConfig
-from sb3_sigma.experiments import load_experiment
-from sb3_sigma.report import bootstrap_mean_band, classify, wilson_interval, write_report
-from sb3_sigma.sweep import Manifest, plan_sweep
+from sb3_sigma.experiments.experiment import load_experiment
+from sb3_sigma.experiments.report import (
+    bootstrap_mean_band,
+    classify,
+    wilson_interval,
+    write_report,
+)
+from sb3_sigma.experiments.sweep import Manifest, plan_sweep
+from sb3_sigma.learning.config import RunConfig
 
 Z = 1.959963984540054
 EXPERIMENT = """

@@ -106,6 +106,14 @@ def test_existing_run_folder_is_never_overwritten(finished_run):
     assert tree_digest(run_dir) == before
 
 
+def test_evaluate_refuses_an_evaluation_too_large_for_memory(finished_run):
+    cwd, run_dir, _ = finished_run
+    before = tree_digest(run_dir)
+    result = run("evaluate.py", run_dir, "--max-memory", "0.001", cwd=cwd, check=False)
+    assert_one_line_error(result, "this evaluation would need about", "--max-memory")
+    assert tree_digest(run_dir) == before
+
+
 def test_evaluate_rejects_missing_incomplete_and_mismatched_runs(finished_run, tmp_path):
     cwd, run_dir, _ = finished_run
     assert_one_line_error(
@@ -142,6 +150,16 @@ def test_evaluate_rejects_missing_incomplete_and_mismatched_runs(finished_run, t
         (["--horizon", "3", "--force-policy", "OL,Li"], "one action per timestep"),
         (["--learning-starts", "600", "--buffer-size", "500"], "--learning-starts cannot exceed"),
         (["--iterations", "0"], "--iterations"),
+        (["--reward-scale", "nan"], "--reward-scale must be a finite number"),
+        (["--learning-rate", "inf"], "--learning-rate must be a finite number"),
+        (["--learning-rate", "0"], "--learning-rate must be greater than 0"),
+        (["--epsilon", "1.5"], "--epsilon must be at least 0 and at most 1"),
+        (["--gamma", "-0.1"], "--gamma must be at least 0 and at most 1"),
+        (["--discount", "0"], "--discount must be greater than 0 and at most 1"),
+        (["--max-grad-norm", "-1"], "--max-grad-norm must be greater than 0"),
+        (["--hidden-sizes", "0,-10,100"], "--hidden-sizes must be at least 0"),
+        (["--batch-size", "ten"], "--batch-size: expects an integer"),
+        (["--learner", "dqn"], "--learner 'dqn' is not one of idqn, sigma, sigma-delta"),
     ],
 )
 def test_train_rejects_impossible_flags(tmp_path, flags, fragment):
@@ -200,3 +218,39 @@ def test_killed_run_resumes_to_exactly_the_same_numbers(tmp_path):
         curves.append([(e.step, e.value) for e in events.Scalars("eval/exact_value")])
     assert [step for step, _ in curves[1]] == list(range(100, 1201, 100))  # no duplicates
     assert curves[1] == curves[0]
+
+
+def test_train_refuses_a_run_too_large_for_memory_at_once(tmp_path):
+    start = time.perf_counter()
+    result = run("train.py", "--horizon", "9", "--no-progress", cwd=tmp_path, check=False)
+    assert_one_line_error(result, "would need about", "--statistic oh", "--max-memory")
+    assert time.perf_counter() - start < 30  # the process starts, checks and exits; no training
+    assert not (tmp_path / "runs").exists()
+    capped = run("train.py", *TINY, "--max-memory", "0.01", cwd=tmp_path, check=False)
+    assert_one_line_error(capped, "would need about", "--max-memory")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_divergence_stops_the_run_and_keeps_what_was_written(tmp_path):
+    flags = [*TINY, "--iterations", "600", "--checkpoint-interval", "100", "--learning-rate",
+             "1e30", "--net", "small", "--name", "boom"]  # fmt: skip
+    result = run("train.py", *flags, cwd=tmp_path, check=False)
+    assert_one_line_error(
+        result, "training diverged at iteration", "agent", "t=", "--learning-rate"
+    )
+    folder = tmp_path / "runs" / "boom"
+    results = json.loads((folder / "results.json").read_text())
+    assert results["status"] == "diverged" and "mean_reward" not in results
+    at = results["iteration"]
+    assert 100 < at <= 600 and f"iteration {at}:" in result.stderr
+    import torch
+
+    checkpoint = torch.load(folder / "checkpoint.pt", weights_only=False)
+    assert checkpoint["iteration"] == (at - 1) // 100 * 100  # the last one before it diverged
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(folder / "tb"))
+    events.Reload()
+    assert [e.step for e in events.Scalars("eval/exact_value")][-1] < at
+    resumed = run("train.py", "--resume", folder, cwd=tmp_path, check=False)
+    assert_one_line_error(resumed, "already", "diverged")

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from random_models import random_problem
 
-from sb3_sigma import solve as solve_module
-from sb3_sigma.histories import n_oh
-from sb3_sigma.policy import evaluate, is_equilibrium, oh_policy_to_joint_policy
-from sb3_sigma.problem import dectiger
-from sb3_sigma.solve import EnumerationTooLarge, count_policies, format_policy, solve
+from sb3_sigma.core import solve as solve_module
+from sb3_sigma.core.histories import n_oh
+from sb3_sigma.core.policy import evaluate, is_equilibrium, oh_policy_to_joint_policy
+from sb3_sigma.core.problems import dectiger
+from sb3_sigma.core.solve import EnumerationTooLarge, count_policies, format_policy, solve
 
 PROBLEMS = Path(__file__).resolve().parents[2] / "shared" / "problems"
 LI, OL, OR = 0, 1, 2
@@ -132,6 +132,6 @@ def test_dectiger_file_if_present():
     path = PROBLEMS / "dectiger.dpomdp"
     if not path.is_file():
         pytest.skip(f"problem files not found at {PROBLEMS}")
-    dpomdp = pytest.importorskip("sb3_sigma.dpomdp")
+    dpomdp = pytest.importorskip("sb3_sigma.core.dpomdp")
     problem = dpomdp.read_dpomdp(path).with_discount(1.0)
     assert solve(problem, 3).value == pytest.approx(5.190812, abs=1e-6)

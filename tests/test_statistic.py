@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from random_models import random_policy, random_problem
 
-from sb3_sigma.histories import aoh_to_oh, extend_aoh, n_aoh, n_oh
-from sb3_sigma.policy import deterministic_rule, oh_policy_to_joint_policy
-from sb3_sigma.problem import dectiger
-from sb3_sigma.statistic import (
+from sb3_sigma.core.histories import aoh_to_oh, extend_aoh, n_aoh, n_oh
+from sb3_sigma.core.policy import deterministic_rule, oh_policy_to_joint_policy
+from sb3_sigma.core.problems import dectiger
+from sb3_sigma.core.statistic import (
     SigmaTracker,
     _update_batched_over_joint_actions,
     initial_sigma,

@@ -3,6 +3,7 @@
 import fcntl
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -12,8 +13,9 @@ from pathlib import Path
 import pytest
 
 from sb3_sigma.cli import main as cli_main
-from sb3_sigma.experiments import load_experiment, parse_assignments, to_arguments
-from sb3_sigma.sweep import Progress, plan_sweep
+from sb3_sigma.experiments.experiment import load_experiment, parse_assignments
+from sb3_sigma.experiments.sweep import Progress, plan_sweep
+from sb3_sigma.learning.config import to_arguments
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = ROOT / "experiments"
@@ -169,6 +171,11 @@ def test_bad_experiment_files_give_one_line(tmp_path, capsys, text, fragment):
         (["EXP", "--set", "iterations"], "KEY=VALUE"),
         (["EXP", "--scheduler", "tcp://127.0.0.1:1"], "--scheduler needs --engine dask"),
         (["EXP", "--seeds", "0"], "must be at least 1"),
+        (["EXP", "--set", "learning-rate=nan"], "--learning-rate must be a finite number"),
+        (
+            ["EXP", "--set", "max-memory=0.001", "--jobs", "2"],
+            "2 run(s) at once of configuration a would need about",
+        ),
     ],
 )
 def test_bad_sweep_arguments_give_one_line(tmp_path, capsys, args, fragment):
@@ -179,6 +186,7 @@ def test_bad_sweep_arguments_give_one_line(tmp_path, capsys, args, fragment):
     assert exit_info.value.code == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and fragment in lines[0], lines
+    assert not (tmp_path / "out").exists()  # refused before anything is written
 
 
 # --- end to end ---------------------------------------------------------------------------------
@@ -301,6 +309,43 @@ def test_a_failing_run_is_recorded_while_the_others_finish(tmp_path):
     assert manifest(out)["runs"]["broken-s0"]["attempts"] == 2
 
 
+def test_sweep_runs_from_a_non_editable_install(tmp_path):
+    """``pip install .`` (no checkout beside the package): every run is ``python -m
+    sb3_sigma.train``."""
+    source, site, work = tmp_path / "source", tmp_path / "site", tmp_path / "work"
+    source.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copyfile(ROOT / name, source / name)
+    for name in ("sb3_sigma", "wrappers"):
+        shutil.copytree(ROOT / name, source / name, ignore=shutil.ignore_patterns("__pycache__"))
+    install = subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
+         "--target", str(site), str(source)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert install.returncode == 0, install.stderr
+    work.mkdir()
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    where = subprocess.run(
+        [sys.executable, "-c", "import sb3_sigma, wrappers; print(sb3_sigma.__file__); "
+         "print(wrappers.__file__)"],
+        cwd=work, env=env, capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    assert all(line.startswith(str(site)) for line in where.stdout.split())
+    experiment = write_experiment(work, '[[configuration]]\nname = "small"\n', seeds=1)
+    result = subprocess.run(
+        [sys.executable, "-m", "sb3_sigma.cli", "sweep", str(experiment), "--budget", "quick",
+         "--out", str(work / "out"), "--jobs", "1"],
+        cwd=work, env=env, capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    run_dir = work / "out" / "small-s0"
+    assert json.loads((run_dir / "results.json").read_text())["status"] == "finished"
+    command = manifest(work / "out")["runs"]["small-s0"]["command"]
+    assert command[1:3] == ["-m", "sb3_sigma.train"]
+    assert (run_dir / "command.txt").read_text().startswith("python -m sb3_sigma.train ")
+
+
 def test_dask_sweep_runs_on_a_local_scheduler(tmp_path):
     distributed = pytest.importorskip("distributed")
     experiment = write_experiment(tmp_path, '[[configuration]]\nname = "a"\n', seeds=2)
@@ -329,7 +374,7 @@ def test_dask_sweep_runs_on_a_local_scheduler(tmp_path):
 
 def test_dask_sweep_reports_an_unreachable_scheduler(tmp_path, capsys, monkeypatch):
     pytest.importorskip("distributed")
-    monkeypatch.setattr("sb3_sigma.sweep.DASK_CONNECT_TIMEOUT", "1s")
+    monkeypatch.setattr("sb3_sigma.experiments.sweep.DASK_CONNECT_TIMEOUT", "1s")
     experiment = write_experiment(tmp_path, '[[configuration]]\nname = "a"\n', seeds=1)
     with pytest.raises(SystemExit) as exit_info:
         cli_main(["sweep", str(experiment), "--engine", "dask", "--scheduler",

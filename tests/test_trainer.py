@@ -4,10 +4,12 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_sigma.config import ConfigError, RunConfig
-from sb3_sigma.problem import dectiger
-from sb3_sigma.statistic import sigma_sequence
-from sb3_sigma.trainer import Trainer, parse_forced_policy, reachable_follows
+from sb3_sigma.core.forcing import parse_forced_policy, reachable_follows
+from sb3_sigma.core.problems import dectiger
+from sb3_sigma.core.statistic import sigma_sequence
+from sb3_sigma.errors import ConfigError
+from sb3_sigma.learning.config import RunConfig
+from sb3_sigma.learning.trainer import Trainer
 
 THREE_AGENTS = """agents: 3
 discount: 1
@@ -50,11 +52,11 @@ def small(**overrides) -> RunConfig:
 )
 def test_plan_sigma_is_the_exact_statistic_of_the_planned_rules(tmp_path, learner, exploration):
     trainer = Trainer(small(learner=learner, exploration=exploration, epsilon=0.5), tmp_path)
-    from sb3_sigma.trainer import plan_episode
+    from sb3_sigma.learning.planning import plan_episode
 
     for _ in range(5):
         plan = plan_episode(
-            trainer.problem, trainer.views, trainer.learners, trainer.exploration, trainer.rng
+            trainer.problem, trainer.layouts, trainer.learners, trainer.exploration, trainer.rng
         )
         exact = sigma_sequence(trainer.problem, plan.rules)
         for t, row in enumerate(plan.sigmas):
@@ -122,7 +124,10 @@ def test_three_agents_any_problem_file(tmp_path):
         small(problem=str(path), horizon=2, learner="sigma-delta", exploration="sequenced"),
         tmp_path / "run",
     )
-    assert [v.rule_size for v in trainer.views[2]] == [2 + 2, 8 + 8]  # agent 2 sees agents 0, 1
+    assert [layout.rule_size for layout in trainer.layouts[2]] == [
+        2 + 2,
+        8 + 8,
+    ]  # agent 2 sees agents 0, 1
     results = trainer.train()
     assert results["optimal"] is not None and np.isfinite(results["exact_value"])
 
@@ -151,7 +156,7 @@ def test_forcing_phase_reaches_the_forced_policy_then_learns(tmp_path):
 
 
 def test_reachable_follows_checks_only_reached_histories():
-    from sb3_sigma.policy import constant_policy
+    from sb3_sigma.core.policy import constant_policy
 
     problem = dectiger()
     policy = constant_policy(problem, [1, 0, 0])
@@ -166,14 +171,14 @@ def test_impossible_combination_names_the_valid_ones():
 
 
 def test_oh_statistic_plans_match_the_oh_tracker(tmp_path):
-    from sb3_sigma.statistic import SigmaTracker
-    from sb3_sigma.trainer import plan_episode
+    from sb3_sigma.core.statistic import SigmaTracker
+    from sb3_sigma.learning.planning import plan_episode
 
     config = small(learner="sigma-delta", exploration="sequenced", statistic="oh", epsilon=0.5)
     trainer = Trainer(config, tmp_path)
-    assert [v.sigma_size for v in trainer.views[0]] == [2, 2 * 4, 2 * 16]
+    assert [layout.sigma_size for layout in trainer.layouts[0]] == [2, 2 * 4, 2 * 16]
     plan = plan_episode(
-        trainer.problem, trainer.views, trainer.learners, trainer.exploration, trainer.rng
+        trainer.problem, trainer.layouts, trainer.learners, trainer.exploration, trainer.rng
     )
     tracker = SigmaTracker(trainer.problem, "oh")
     for t, row in enumerate(plan.sigmas):

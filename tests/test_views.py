@@ -5,10 +5,11 @@ import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-from sb3_sigma.histories import aoh_encoding
-from sb3_sigma.problem import dectiger
-from sb3_sigma.statistic import initial_sigma, update_sigma
-from wrappers.views import AgentTimestepView, flat_rules, uniform_policy
+from sb3_sigma.core.histories import aoh_encoding
+from sb3_sigma.core.inputs import flat_rules
+from sb3_sigma.core.problems import dectiger
+from sb3_sigma.core.statistic import initial_sigma, update_sigma
+from wrappers.views import AgentTimestepView, uniform_policy
 
 
 @pytest.mark.parametrize(
@@ -33,8 +34,8 @@ def test_features_concatenate_history_sigma_and_earlier_rules():
     view = AgentTimestepView(problem, 3, 1, 1, sees_sigma=True, sees_rules=True)
     policy = uniform_policy(problem, 3)
     sigma = update_sigma(problem, initial_sigma(problem), policy[0]).reshape(1, -1)
-    rules = flat_rules(policy[1], 2)
-    x = view.features(np.array([5]), sigma, rules)
+    rules = flat_rules(policy[1], 2)[None, :]
+    x = view.layout.encode(np.array([5]), sigma, rules)
     np.testing.assert_array_equal(x[0, :5], aoh_encoding(3, 2, 1)[5])
     np.testing.assert_allclose(x[0, 5 : 5 + 72], sigma[0], rtol=1e-6)
     np.testing.assert_allclose(x[0, 77:], 1 / 3, rtol=1e-6)
@@ -75,6 +76,6 @@ def test_view_reset_is_seeded():
 
 def test_oh_statistic_view_is_smaller_and_passes_env_checkers():
     view = AgentTimestepView(dectiger(), 4, 1, 3, sees_sigma=True, sees_rules=True, statistic="oh")
-    assert view.sigma_size == 2 * 8 * 8  # instead of 2 * 216 * 216
+    assert view.layout.sigma_size == 2 * 8 * 8  # instead of 2 * 216 * 216
     gym_check_env(view, skip_render_check=True)
     sb3_check_env(view, warn=False)

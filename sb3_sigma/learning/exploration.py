@@ -12,14 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..core.policy import deterministic_rule
+
 STRATEGIES = ("individual-actions", "individual-rules", "joint-rules", "sequenced")
-
-
-def one_hot_rule(actions: np.ndarray, n_actions: int) -> np.ndarray:
-    """The deterministic decision rule taking ``actions[k]`` after history k."""
-    rule = np.zeros((len(actions), n_actions))
-    rule[np.arange(len(actions)), actions] = 1.0
-    return rule
 
 
 def epsilon_soft_rule(greedy: np.ndarray, n_actions: int, epsilon: float) -> np.ndarray:
@@ -69,5 +64,5 @@ class Exploration:
         if self.strategy == "individual-actions":
             return epsilon_soft_rule(greedy, n_actions, self.epsilon)
         if explore:
-            return one_hot_rule(rng.integers(0, n_actions, size=len(greedy)), n_actions)
-        return one_hot_rule(greedy, n_actions)
+            return deterministic_rule(rng.integers(0, n_actions, size=len(greedy)), n_actions)
+        return deterministic_rule(greedy, n_actions)

@@ -10,15 +10,15 @@ the same ring of episodes. Hence the design:
   which is the same for all agents and so is never copied per learner, and which a
   :class:`ContextColumn` keeps once per distinct value, sparsely where it is sparse;
 - :class:`LearnerReplayBuffer` is the SB3 buffer of learner (i, t): it samples its own minibatch
-  of episodes and builds ``observations`` with the view of (i, t) and ``next_observations`` with
-  the view of (i, t+1), each in its own space.
+  of episodes and builds ``observations`` with the input layout of (i, t) and
+  ``next_observations`` with that of (i, t+1), each in its own space
+  (:meth:`EpisodeMemory.inputs`).
 """
 
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Callable, Sequence
-from functools import partial
+from collections.abc import Sequence
 
 import numpy as np
 import torch as th
@@ -26,10 +26,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import BaseBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
-from wrappers.views import Fill
-
-#: Builds network inputs from (history indices, sigma writer, rules writer) of a batch.
-FeatureFn = Callable[[np.ndarray, Fill | None, Fill | None], np.ndarray]
+from ..core.inputs import InputLayout
 
 
 class ContextColumn:
@@ -210,14 +207,18 @@ class EpisodeMemory:
         self.pos = 0
         self.size = 0
 
-    def step_context(self, t: int, slots: np.ndarray) -> tuple[Fill | None, Fill | None]:
-        """Writers of the sigma rows and rule rows of step ``t`` of the episodes in ``slots``
-        (each a function filling the zeroed batch slice it is given, see ``view.features``)."""
-        fills = []
-        for columns in (self.sigmas, self.rules):
-            column = None if columns is None else columns[t]
-            fills.append(None if column is None else partial(column.gather_into, slots))
-        return fills[0], fills[1]
+    def inputs(self, layout: InputLayout, slots: np.ndarray) -> np.ndarray:
+        """The inputs of learner (layout.agent, layout.t) for the episodes in ``slots``, float32
+        ``[len(slots), input_size]``, every part gathered straight into place."""
+        out = np.zeros((len(slots), layout.input_size), dtype=np.float32)
+        out[:, : layout.history_width] = layout.history_table[
+            self.histories[slots, layout.agent, layout.t]
+        ]
+        if layout.sigma_size:
+            self.sigmas[layout.t].gather_into(slots, out[:, layout.sigma_columns])
+        if layout.rule_size:
+            self.rules[layout.t].gather_into(slots, out[:, layout.rule_columns])
+        return out
 
     @property
     def nbytes(self) -> int:
@@ -251,11 +252,17 @@ class EpisodeMemory:
 
 
 class LearnerReplayBuffer(BaseBuffer):
-    """The replay memory of learner (agent, t), a view onto an :class:`EpisodeMemory`.
+    """The replay memory of learner (agent, t): SB3's buffer interface onto an
+    :class:`EpisodeMemory`.
 
-    Constructed by SB3 with the usual buffer arguments (it allocates nothing); the trainer then
-    calls :meth:`bind`. Transitions are written once per episode through the episode memory, so
-    :meth:`add` is not used.
+    SB3 builds it with the usual buffer arguments plus ``replay_buffer_kwargs`` (the memory and
+    the input layouts). Transitions are written once per episode through the episode memory, so
+    :meth:`add` is not used. A learner loaded from a zip for evaluation has no memory.
+
+    :param memory: the run's episode memory (``None``: a learner loaded for evaluation only).
+    :param layout: the input layout of (agent, t).
+    :param next_layout: the input layout of (agent, t+1), ``None`` at the last step.
+    :param seed: seeds this learner's minibatch sampling.
     """
 
     def __init__(
@@ -266,27 +273,14 @@ class LearnerReplayBuffer(BaseBuffer):
         device: th.device | str = "auto",
         n_envs: int = 1,
         optimize_memory_usage: bool = False,
+        memory: EpisodeMemory | None = None,
+        layout: InputLayout | None = None,
+        next_layout: InputLayout | None = None,
+        seed: int | None = None,
     ) -> None:
-        super().__init__(buffer_size, observation_space, action_space, device, n_envs=n_envs)
-        self.memory: EpisodeMemory | None = None
-        self.rng = np.random.default_rng()
-
-    def bind(
-        self,
-        memory: EpisodeMemory,
-        agent: int,
-        t: int,
-        features: FeatureFn,
-        next_features: FeatureFn | None,
-        seed: int,
-    ) -> None:
-        """Attach the shared memory and the feature builders of (agent, t) and (agent, t+1).
-
-        :param next_features: ``None`` for the last step, whose target has no successor.
-        :param seed: seeds this learner's minibatch sampling.
-        """
-        self.memory, self.agent, self.t = memory, agent, t
-        self.features, self.next_features = features, next_features
+        capacity = buffer_size if memory is None else memory.capacity
+        super().__init__(capacity, observation_space, action_space, device, n_envs=n_envs)
+        self.memory, self.layout, self.next_layout = memory, layout, next_layout
         self.rng = np.random.default_rng(seed)
 
     def size(self) -> int:
@@ -304,15 +298,15 @@ class LearnerReplayBuffer(BaseBuffer):
         return super().to_torch(array, copy=False)
 
     def _get_samples(self, batch_inds: np.ndarray, env=None) -> ReplayBufferSamples:
-        memory, i, t = self.memory, self.agent, self.t
-        obs = self.features(memory.histories[batch_inds, i, t], *memory.step_context(t, batch_inds))
-        if self.next_features is None:
-            next_obs = np.zeros((len(batch_inds), 1), dtype=np.float32)
-            dones = np.ones((len(batch_inds), 1), dtype=np.float32)
+        memory, layout = self.memory, self.layout
+        i, t, batch = layout.agent, layout.t, len(batch_inds)
+        obs = memory.inputs(layout, batch_inds)
+        if self.next_layout is None:
+            next_obs = np.zeros((batch, 1), dtype=np.float32)
+            dones = np.ones((batch, 1), dtype=np.float32)
         else:
-            next_hist = memory.histories[batch_inds, i, t + 1]
-            next_obs = self.next_features(next_hist, *memory.step_context(t + 1, batch_inds))
-            dones = np.zeros((len(batch_inds), 1), dtype=np.float32)
+            next_obs = memory.inputs(self.next_layout, batch_inds)
+            dones = np.zeros((batch, 1), dtype=np.float32)
         return ReplayBufferSamples(
             observations=self.to_torch(obs),
             actions=self.to_torch(memory.actions[batch_inds, i, t][:, None]),
@@ -321,3 +315,10 @@ class LearnerReplayBuffer(BaseBuffer):
             rewards=self.to_torch(memory.rewards[batch_inds, t][:, None]),
             discounts=None,
         )
+
+    def state_dict(self) -> dict:
+        """The sampler's state (the episodes are the memory's)."""
+        return {"rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.rng.bit_generator.state = state["rng"]

@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import ReportError
+from ..learning.runs import RunFolder
 from .sweep import MANIFEST, NOT_THESIS_NOTE
 
 #: z of a two-sided 95% interval.
@@ -46,10 +48,6 @@ BUDGET_COLUMNS = (
     "iterations", "learning_rate", "reward_scale", "learning_starts", "target_update_interval",
     "buffer_size", "final_eval_episodes",
 )  # fmt: skip
-
-
-class ReportError(ValueError):
-    """A sweep folder that is missing or unreadable."""
 
 
 # --- statistics -------------------------------------------------------------------------------
@@ -119,7 +117,12 @@ class RunRecord:
 
     @property
     def finished(self) -> bool:
-        return self.results is not None
+        """It ended with a final evaluation (not unfinished, failed or diverged)."""
+        return self.results is not None and self.results.get("status", "finished") == "finished"
+
+    def __post_init__(self) -> None:
+        if self.results is not None and self.results.get("status") == "diverged":
+            self.status, self.error = "diverged", self.results.get("error")
 
 
 @dataclass
@@ -166,8 +169,8 @@ def load_sweep(path: str | Path) -> Sweep:
                 seed=int(entry.get("seed", 0)),
                 run_dir=run_dir,
                 status=entry.get("status", "unknown"),
-                results=_read_json(run_dir / "results.json"),
-                config=_read_json(run_dir / "config.json"),
+                results=_read_json(RunFolder(run_dir).results),
+                config=_read_json(RunFolder(run_dir).config),
                 error=entry.get("error"),
             )
         )
@@ -343,7 +346,7 @@ def markdown_table(sweep: Sweep, rows: list[Row], figures: dict[str, str]) -> st
         "## Final policies (exact, from the core)",
         "",
         "| configuration | optimal | sub-optimal equilibrium | not an equilibrium | "
-        "unfinished or failed |",
+        "unfinished, failed or diverged |",
         "|---|---|---|---|---|",
     ]
     for row in rows:
@@ -496,7 +499,7 @@ def read_curves(run_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """The run's ``eval/mean_reward`` and ``eval/exact_value`` as (iterations, values)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    tb = run_dir / "tb"
+    tb = RunFolder(run_dir).tensorboard
     if not tb.is_dir():
         return {}
     events = EventAccumulator(str(tb), size_guidance={"scalars": 0})

@@ -1,13 +1,15 @@
 """Sweeps: every (configuration x seed) of an experiment file as its own ``train.py`` run.
 
 The experiment file (``experiments/*.toml``: configurations, seeds, settings, budgets) is read
-and checked by :mod:`sb3_sigma.experiments`. This module plans a sweep (:func:`plan_sweep`),
-executes its runs (:func:`run_sweep`), records them in the manifest and shows the progress; it
-is the ``sb3-sigma sweep`` command.
+and checked by :mod:`sb3_sigma.experiments.experiment`. This module plans a sweep
+(:func:`plan_sweep`), executes its runs (:func:`run_sweep`), records them in the manifest and
+shows the progress; it is the ``sb3-sigma sweep`` command.
 
-Every run is ``python train.py ... --log-dir OUT --name <configuration>-s<seed> --torch-threads 1
---no-progress`` in a subprocess, so a run of a sweep is exactly a run a researcher could start by
-hand. What the disk says is the truth, the manifest ``OUT/sweep.json`` is the record:
+Every run is ``python -m sb3_sigma.train ... --log-dir OUT --name <configuration>-s<seed>
+--torch-threads 1 --no-progress`` in a subprocess (``python train.py`` with the same flags), so a
+run of a sweep is exactly a run a researcher could start by hand, and sweeps work from any
+install of the package. What the disk says is the truth, the manifest ``OUT/sweep.json`` is the
+record:
 
 - ``results.json`` in the run folder: finished, skipped on a restart;
 - ``checkpoint.pt`` but no results: continued with ``train.py --resume``;
@@ -40,29 +42,26 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from .config import ConfigError, RunConfig
+from ..console import positive_int
+from ..errors import ConfigError, SweepError
+from ..learning.config import RunConfig, is_thesis_budget, to_arguments, value_text
+from ..learning.runs import RunFolder, atomic_write_text
 
-# load_experiment and SweepError are re-exported: ``from sb3_sigma.sweep import load_experiment,
-# plan_sweep, run_sweep`` (README) keeps working.
-from .experiments import (
+# load_experiment is re-exported: ``from sb3_sigma.experiments.sweep import load_experiment,
+# plan_sweep, run_sweep`` (README) works.
+from .experiment import (
     Experiment,
-    SweepError,
-    _argument_text,
     budget_text,
-    is_thesis_budget,
     load_experiment,
     parse_assignments,
-    parse_run_config,
     resolve_settings,
-    to_arguments,
-    train_script,
+    run_config,
 )
 
 MANIFEST = "sweep.json"
 ENGINES = ("local", "dask")
-RUN_RECORD = "sweep_run.json"
-RESULTS = "results.json"
-CHECKPOINT = "checkpoint.pt"
+#: How each run is started: the package's own entry point, so that any install can sweep.
+TRAIN_COMMAND = (sys.executable, "-m", "sb3_sigma.train")
 NOT_THESIS_NOTE = "NOT the thesis budget (SPEC section 3): numbers are not comparable one to one"
 ERROR_TAIL_LINES = 15
 #: How long to try to reach a Dask scheduler before giving up.
@@ -155,19 +154,19 @@ def plan_sweep(
     for configuration in configurations:
         settings = resolve_settings(experiment, configuration, budget, overrides)
         where = f"{experiment.path} configuration {configuration.name} (budget {budget})"
-        config = parse_run_config(to_arguments(settings), where)
+        config = run_config(settings, where)
         if "checkpoint_interval" not in settings:
             settings["checkpoint_interval"] = default_checkpoint_interval(config)
         thesis = budget == "thesis" and is_thesis_budget(config)
         thesis_flags.append(thesis)
         for seed in seed_list:
             name = f"{configuration.name}-s{seed}"
-            arguments = [
-                *to_arguments(settings),
-                "--seed", str(seed), "--log-dir", str(out_dir), "--name", name,
-                "--torch-threads", "1", "--no-progress",
-            ]  # fmt: skip
-            configs[name] = parse_run_config(arguments, where)
+            managed = {
+                "seed": seed, "log_dir": str(out_dir), "name": name, "torch_threads": 1,
+                "progress": False,
+            }  # fmt: skip
+            arguments = to_arguments({**settings, **managed})
+            configs[name] = run_config({**settings, **managed}, where)
             record = {
                 "experiment": experiment.name,
                 "configuration": configuration.name,
@@ -214,10 +213,14 @@ class RunOutcome:
 
 
 def run_state(run_dir: Path) -> str:
-    """``finished``, ``resumable`` (a checkpoint, no results), ``partial`` or ``absent``."""
-    if (run_dir / RESULTS).is_file():
+    """``finished``, ``resumable`` (a checkpoint, no results), ``partial`` or ``absent``.
+
+    A run that diverged has ended too: its ``results.json`` says so.
+    """
+    folder = RunFolder(run_dir)
+    if folder.results.is_file():
         return "finished"
-    if (run_dir / CHECKPOINT).is_file():
+    if folder.checkpoint.is_file():
         return "resumable"
     return "partial" if run_dir.exists() else "absent"
 
@@ -248,13 +251,12 @@ def execute_run(spec: RunSpec, should_stop: Callable[[], bool] = _never) -> RunO
             return RunOutcome(spec.name, "finished", skipped=True)
         if should_stop():
             return RunOutcome(spec.name, "interrupted")
-        script = str(train_script())
         if state == "resumable":
-            command = [sys.executable, script, "--resume", str(run_dir), "--no-progress"]
+            command = [*TRAIN_COMMAND, "--resume", str(run_dir), "--no-progress"]
         else:
             if state == "partial":  # died before its first checkpoint: nothing to keep
                 shutil.rmtree(run_dir)
-            command = [sys.executable, script, *spec.arguments]
+            command = [*TRAIN_COMMAND, *spec.arguments]
         return _supervise(spec, command, lock, should_stop, resumed=state == "resumable")
     finally:
         os.close(lock)
@@ -332,17 +334,11 @@ def _write_run_record(spec: RunSpec, outcome: RunOutcome) -> None:
     if not run_dir.is_dir():
         return
     record = {**spec.record, "status": outcome.status, "updated": _now()}
-    _atomic_write(run_dir / RUN_RECORD, json.dumps(record, indent=2) + "\n")
+    atomic_write_text(RunFolder(run_dir).sweep_record, json.dumps(record, indent=2) + "\n")
 
 
 def _now() -> str:
     return _dt.datetime.now().astimezone().isoformat(timespec="seconds")
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    partial = path.with_name(path.name + ".partial")
-    partial.write_text(text)
-    os.replace(partial, path)
 
 
 # --- the manifest -----------------------------------------------------------------------------
@@ -368,7 +364,7 @@ class Manifest:
             "budget": plan.budget,
             "thesis_budget": plan.thesis_budget,
             "budget_note": "thesis budget" if plan.thesis_budget else NOT_THESIS_NOTE,
-            "overrides": {key: _argument_text(value) for key, value in plan.overrides.items()},
+            "overrides": {key: value_text(key, value) for key, value in plan.overrides.items()},
             "engine": engine,
             "configurations": _merge_configurations(
                 previous.get("configurations", []), experiment, {r.configuration for r in plan.runs}
@@ -427,7 +423,7 @@ class Manifest:
     def save(self) -> None:
         with self.lock:
             payload = {**self.header, "updated": _now(), "runs": self.runs}
-            _atomic_write(self.path, json.dumps(payload, indent=2) + "\n")
+            atomic_write_text(self.path, json.dumps(payload, indent=2) + "\n")
 
 
 def _disk_status(run_dir: Path, recorded: str | None) -> str:
@@ -460,9 +456,9 @@ def check_consistent(plan: SweepPlan) -> None:
 
     :raises SweepError: an existing run folder whose ``config.json`` differs from the plan.
     """
-    ignored = {"log_dir", "progress", "name", "extra"}
+    ignored = {"log_dir", "progress", "name"}
     for spec in plan.runs:
-        path = Path(spec.run_dir) / "config.json"
+        path = RunFolder(Path(spec.run_dir)).config
         if not path.is_file():
             continue
         try:
@@ -607,6 +603,8 @@ def run_sweep(
     """
     if engine not in ENGINES:
         raise ConfigError(f"unknown engine {engine!r}; choose {' or '.join(ENGINES)}")
+    jobs = jobs or usable_cores()
+    check_sweep_size(plan, min(jobs, len(plan.runs)) if engine == "local" else 1)
     plan.out_dir.mkdir(parents=True, exist_ok=True)
     with _sweep_lock(plan.out_dir):
         check_consistent(plan)
@@ -616,9 +614,8 @@ def run_sweep(
         todo = [s for s in plan.runs if manifest.runs[s.name]["status"] != "finished"]
         summary = SweepSummary(skipped=len(plan.runs) - len(todo))
         for spec in plan.runs:
-            if spec not in todo and not (Path(spec.run_dir) / RUN_RECORD).is_file():
+            if spec not in todo and not RunFolder(Path(spec.run_dir)).sweep_record.is_file():
                 _write_run_record(spec, RunOutcome(spec.name, "finished"))
-        jobs = jobs or usable_cores()
         label = f"{plan.experiment.name} [{budget_text(plan.budget, plan.thesis_budget)}]"
         start = time.time()
         if todo:
@@ -629,6 +626,36 @@ def run_sweep(
         summary.wall_seconds = time.time() - start
         manifest.save()
         return summary
+
+
+def check_sweep_size(plan: SweepPlan, at_once: int) -> None:
+    """Refuse, before any run starts, a sweep whose runs would not fit in memory side by side.
+
+    :param at_once: runs that execute at the same time on this machine.
+    :raises TooLargeError: one line naming the configuration, the estimate and the ways out.
+    """
+    from ..core.problems import load_problem
+    from ..errors import UserError
+    from ..learning.footprint import Footprint, check_memory, run_footprint
+
+    checked = set()
+    for spec in plan.runs:
+        if spec.configuration in checked:
+            continue
+        checked.add(spec.configuration)
+        config = plan.configs[spec.name]
+        try:
+            problem = load_problem(config.problem, config.discount)
+        except UserError:
+            continue  # the run fails with this error, recorded in the manifest
+        one = run_footprint(problem, config)
+        together = Footprint({part: size * at_once for part, size in one.parts.items()})
+        limit = None if config.max_memory is None else int(config.max_memory * 1e9 * at_once)
+        check_memory(
+            together, limit, f"{at_once} run(s) at once of configuration {spec.configuration}",
+            "use fewer --jobs, --set statistic=oh, a smaller horizon or buffer-size, or raise "
+            "max-memory",
+        )  # fmt: skip
 
 
 def usable_cores() -> int:
@@ -841,8 +868,6 @@ def _dask_running(client: Any, keys: dict, starts: dict[str, float], manifest: M
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``sb3-sigma sweep`` flags."""
-    from .cli import positive_int
-
     add = parser.add_argument
     add("config", metavar="CONFIG", help="an experiment file, experiments/*.toml")
     add("--seeds", type=positive_int, default=None, metavar="N",

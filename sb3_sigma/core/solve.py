@@ -4,7 +4,7 @@ Agents 0..n-2 (the "group") enumerate every deterministic observation-history po
 agent best-responds to each. With the group deterministic, the group's part of the statistic is
 over its joint OH (Eq. 3.1.17) and only the responder's part is over AOHs, so the forward weights
 are ``W_t[s, group_oh, aoh_last]`` with the responder's own rule replaced by ones (as in
-:func:`sb3_sigma.policy.best_response`). All group policies are handled at once as arrays:
+:func:`sb3_sigma.core.policy.best_response`). All group policies are handled at once as arrays:
 a policy is a digit string ``(c_0, ..., c_{h-1})`` where ``c_t`` chooses the group's actions
 after all its OHs at t, the forward weights are computed once per prefix ``(c_0..c_{t-1})`` and
 the responder's backward induction once per policy.
@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import EnumerationTooLarge
 from .histories import format_oh, n_aoh, n_oh
 from .policy import (
     aoh_rules_to_oh_policy,
@@ -38,10 +39,6 @@ CHUNK_ENTRIES = 1 << 23
 VALUE_TIE_TOLERANCE = 1e-9
 
 
-class EnumerationTooLarge(ValueError):
-    """Solving exactly would enumerate more policies than allowed."""
-
-
 @dataclass(frozen=True)
 class Solution:
     """An optimal joint policy.
@@ -49,7 +46,7 @@ class Solution:
     :param value: its exact expected (discounted) return.
     :param oh_policies: per agent, per t, the int array ``[n_oh_t]`` of actions after each OH.
     :param joint_policy: the same policy over AOHs (see
-        :func:`sb3_sigma.policy.oh_policy_to_joint_policy`).
+        :func:`sb3_sigma.core.policy.oh_policy_to_joint_policy`).
     :param horizon: the horizon solved.
     :param n_policies: how many group policies were enumerated.
     """
@@ -74,6 +71,23 @@ def count_policies(problem: DecPOMDP, horizon: int, agents: Iterable[int] | None
     return math.prod(problem.n_actions[i] ** e for i, e in exponent_of.items())
 
 
+def check_enumeration(problem: DecPOMDP, horizon: int, max_policies: int) -> int:
+    """The number of policies :func:`solve` enumerates, :func:`count_policies`.
+
+    :raises EnumerationTooLarge: agents 0..n-2 have more than ``max_policies`` deterministic
+        OH policies together.
+    """
+    n_policies = count_policies(problem, horizon)
+    if n_policies > max_policies:
+        group = "agent 0" if problem.n_agents == 2 else f"agents 0..{problem.n_agents - 2}"
+        raise EnumerationTooLarge(
+            f"solving {problem.name} exactly at horizon {horizon} would enumerate "
+            f"{n_policies:,} deterministic policies of {group}, more than the limit of "
+            f"{max_policies:,} (max_policies)"
+        )
+    return n_policies
+
+
 def solve(problem: DecPOMDP, horizon: int, max_policies: int = DEFAULT_MAX_POLICIES) -> Solution:
     """The exact optimal joint policy for ``horizon`` steps (ties: lowest actions first).
 
@@ -83,14 +97,7 @@ def solve(problem: DecPOMDP, horizon: int, max_policies: int = DEFAULT_MAX_POLIC
     """
     if horizon < 1:
         raise ValueError(f"horizon must be at least 1, got {horizon}")
-    n_policies = count_policies(problem, horizon)
-    if n_policies > max_policies:
-        group = "agent 0" if problem.n_agents == 2 else f"agents 0..{problem.n_agents - 2}"
-        raise EnumerationTooLarge(
-            f"solving {problem.name} exactly at horizon {horizon} would enumerate "
-            f"{n_policies:,} deterministic policies of {group}, more than the limit of "
-            f"{max_policies:,} (max_policies)"
-        )
+    n_policies = check_enumeration(problem, horizon, max_policies)
     enumeration = _GroupEnumeration(problem, horizon)
     values = np.concatenate(
         [enumeration.values(lo, hi) for lo, hi in enumeration.chunks(CHUNK_ENTRIES)]

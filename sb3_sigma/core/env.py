@@ -1,11 +1,10 @@
-"""The Dec-POMDP as a PettingZoo parallel environment, and a vectorised episode simulator.
+"""The Dec-POMDP as a PettingZoo parallel environment.
 
 :class:`DecPOMDPEnv` plays one episode at a time through the PettingZoo ``ParallelEnv`` API (for
-inspection, debugging and any PettingZoo tooling). :func:`simulate_returns` samples many episodes
-of a joint policy at once with numpy (for evaluation). Both follow the model of SPEC section 1: the
+inspection, debugging and any PettingZoo tooling); it follows the model of SPEC section 1: the
 hidden state starts from ``b0``; at each step the joint action is executed, ``s' ~ T[s, ja, :]``,
 ``jo ~ O[ja, s', :]``, every agent receives its own component of ``jo`` and the team reward
-``R[s, ja]``.
+``R[s, ja]``. Many episodes at once are :func:`sb3_sigma.core.simulate.simulate_returns`'s job.
 
 This is the one core module that imports PettingZoo (and through it Gymnasium, for the
 ``Discrete`` spaces); the rest of the numpy core does not depend on it.
@@ -13,7 +12,6 @@ This is the one core module that imports PettingZoo (and through it Gymnasium, f
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -22,26 +20,12 @@ from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
 from .problem import DecPOMDP
+from .simulate import sample_rows
 
 
 def agent_names(n_agents: int) -> list[str]:
     """The PettingZoo agent ids ``"agent_0" .. "agent_{n-1}"``, in the model's agent order."""
     return [f"agent_{i}" for i in range(n_agents)]
-
-
-def sample_rows(probabilities: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Draw one index from every row of a batch of categorical distributions.
-
-    Inverse-CDF sampling with one uniform per row; rows are renormalised by their sum, so a
-    row that sums to 1 only up to round-off can never yield a zero-probability index.
-
-    :param probabilities: ``[N, K]`` non-negative rows.
-    :param rng: the generator to draw from.
-    :return: int64 ``[N]`` indices in ``0..K-1``.
-    """
-    cdf = np.cumsum(probabilities, axis=1)
-    threshold = rng.random(len(cdf)) * cdf[:, -1]
-    return (cdf <= threshold[:, None]).sum(axis=1).astype(np.int64)
 
 
 class DecPOMDPEnv(ParallelEnv):
@@ -139,6 +123,16 @@ class DecPOMDPEnv(ParallelEnv):
             self.agents = []
         return observations, rewards, terminations, truncations, infos
 
+    def state_dict(self) -> dict:
+        """The generator's state, so that a restored environment draws what this one would."""
+        return {"rng": self.np_random.bit_generator.state, "seed": self.np_random_seed}
+
+    def load_state_dict(self, state: dict) -> None:
+        if self.np_random is None:
+            self.np_random, _ = seeding.np_random(state["seed"])
+        self.np_random.bit_generator.state = state["rng"]
+        self.np_random_seed = state["seed"]
+
     def _checked_action(self, agent: str, actions: dict[str, int]) -> int:
         if agent not in actions:
             raise ValueError(f"no action given for {agent}")
@@ -155,73 +149,3 @@ class DecPOMDPEnv(ParallelEnv):
             return self.possible_agents.index(agent)
         except ValueError:
             raise KeyError(f"unknown agent {agent!r}; agents are {self.possible_agents}") from None
-
-
-def simulate_returns(
-    problem: DecPOMDP,
-    joint_policy: Sequence[Sequence[np.ndarray]],
-    n_episodes: int,
-    rng: np.random.Generator | int | None = None,
-) -> np.ndarray:
-    """Sample ``n_episodes`` episodes of a joint policy at once and return their returns.
-
-    The return of an episode is the discounted sum ``sum_t problem.discount**t * r_t`` over the
-    ``h = len(joint_policy)`` steps (the plain sum when the discount is 1, as in every experiment),
-    so its expectation is what :func:`sb3_sigma.policy.evaluate` computes exactly.
-
-    Episodes run in parallel as numpy arrays; the only Python loops are over timesteps and agents.
-    Each agent's AOH index is kept as in :mod:`sb3_sigma.histories`:
-    ``idx_{t+1} = idx_t * (A * O) + a * O + o``.
-
-    :param problem: the Dec-POMDP.
-    :param joint_policy: a list over t of joint decision rules; ``joint_policy[t][i]`` is agent
-        ``i``'s rule at ``t``, either a float array ``[n_aoh_t, A^i]`` of action distributions
-        (actions are sampled from it) or an int array ``[n_aoh_t]`` of deterministic actions.
-    :param n_episodes: how many episodes to simulate.
-    :param rng: a numpy ``Generator``, or a seed for a fresh one.
-    :raises ValueError: when a rule's shape does not fit the problem and timestep.
-    :return: float64 ``[n_episodes]``, the return of each episode.
-    """
-    rng = np.random.default_rng(rng)
-    n_actions, n_observations = problem.n_actions, problem.n_observations
-    states = sample_rows(np.broadcast_to(problem.b0, (n_episodes, problem.n_states)), rng)
-    aoh_indices = [np.zeros(n_episodes, dtype=np.int64) for _ in range(problem.n_agents)]
-    returns = np.zeros(n_episodes)
-    for t, joint_rule in enumerate(joint_policy):
-        actions = [
-            _sample_actions(_checked_rule(joint_rule, i, t, problem), aoh_indices[i], rng)
-            for i in range(problem.n_agents)
-        ]
-        joint_actions = np.ravel_multi_index(actions, n_actions)
-        returns += problem.discount**t * problem.R[states, joint_actions]
-        states = sample_rows(problem.T[states, joint_actions], rng)
-        joint_observations = sample_rows(problem.O[joint_actions, states], rng)
-        observations = np.unravel_index(joint_observations, n_observations)
-        for i, (A, O) in enumerate(zip(n_actions, n_observations, strict=True)):
-            aoh_indices[i] = aoh_indices[i] * (A * O) + actions[i] * O + observations[i]
-    return returns
-
-
-def _sample_actions(
-    rule: np.ndarray, aoh_indices: np.ndarray, rng: np.random.Generator
-) -> np.ndarray:
-    if rule.ndim == 1:
-        return rule[aoh_indices].astype(np.int64)
-    return sample_rows(rule[aoh_indices], rng)
-
-
-def _checked_rule(joint_rule: Sequence[np.ndarray], agent: int, t: int, problem: DecPOMDP):
-    if len(joint_rule) != problem.n_agents:
-        raise ValueError(
-            f"joint rule at t={t} has {len(joint_rule)} agents' rules, expected {problem.n_agents}"
-        )
-    rule = np.asarray(joint_rule[agent])
-    A, O = problem.n_actions[agent], problem.n_observations[agent]
-    n_aoh = (A * O) ** t
-    expected = (n_aoh,) if rule.ndim == 1 else (n_aoh, A)
-    if rule.shape != expected:
-        raise ValueError(
-            f"rule of agent {agent} at t={t} has shape {rule.shape}, expected {expected} "
-            f"(or [{n_aoh}] of actions)"
-        )
-    return rule

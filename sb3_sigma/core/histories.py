@@ -5,13 +5,14 @@ a_{t-1}, o_t)``; there are ``(A * O) ** t`` of them. Its index is mixed radix wi
 the most significant digit: ``idx_{t+1} = idx_t * (A * O) + a * O + o`` and ``idx_0 = 0``.
 An observation history (OH) ``(o_1, ..., o_t)`` is indexed the same way with radix ``O``.
 A joint AOH (joint OH) index is ``np.ravel_multi_index`` of the individual indices, agent 0 the
-most significant digit, as for joint actions in :mod:`sb3_sigma.problem`.
+most significant digit, as for joint actions in :mod:`sb3_sigma.core.problem`.
 
 Here ``A`` and ``O`` are the numbers of actions and observations of ONE agent.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -29,12 +30,12 @@ def n_oh(O: int, t: int) -> int:
 
 def n_joint_aoh(n_actions: Sequence[int], n_observations: Sequence[int], t: int) -> int:
     """Number of joint AOHs at ``t``: the product over agents of :func:`n_aoh`."""
-    return int(np.prod([n_aoh(A, O, t) for A, O in zip(n_actions, n_observations, strict=True)]))
+    return math.prod(n_aoh(A, O, t) for A, O in zip(n_actions, n_observations, strict=True))
 
 
 def n_joint_oh(n_observations: Sequence[int], t: int) -> int:
     """Number of joint OHs at ``t``: the product over agents of :func:`n_oh`."""
-    return int(np.prod([n_oh(O, t) for O in n_observations]))
+    return math.prod(n_oh(O, t) for O in n_observations)
 
 
 def extend_aoh(index: int, action: int, observation: int, A: int, O: int) -> int:

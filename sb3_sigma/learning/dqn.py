@@ -20,9 +20,8 @@ import torch.nn.functional as F
 from stable_baselines3 import DQN
 from stable_baselines3.common.logger import Logger
 
-from .memory import LearnerReplayBuffer
-
-LOSSES = {"mse": F.mse_loss, "huber": F.smooth_l1_loss}
+from .config import LOSSES
+from .replay import LearnerReplayBuffer
 
 
 class NextStepDQN(DQN):
@@ -31,7 +30,11 @@ class NextStepDQN(DQN):
     :param policy: SB3 policy (``"MlpPolicy"``).
     :param env: the (agent, t) view (gives the observation and action spaces).
     :param loss: ``"mse"`` (squared error, the thesis) or ``"huber"``.
-    :param kwargs: passed to SB3's ``DQN`` (learning_rate, buffer_size, batch_size, gamma, ...).
+    :param kwargs: passed to SB3's ``DQN``: the settings :meth:`train` uses (learning_rate,
+        batch_size, gamma, max_grad_norm, policy_kwargs, seed, device) and
+        ``replay_buffer_kwargs`` for :class:`~sb3_sigma.learning.replay.LearnerReplayBuffer`.
+        The trainer runs the schedule itself (learning starts, target copies, exploration), so
+        SB3's own settings for those are not used.
     """
 
     def __init__(self, policy, env, loss: str = "mse", **kwargs) -> None:
@@ -42,13 +45,14 @@ class NextStepDQN(DQN):
         self.set_logger(Logger(folder=None, output_formats=[]))  # the trainer logs; SB3 needs one
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "successor"]
+        # The memory is the run's, not the model's: a loaded learner gets none.
+        return [*super()._excluded_save_params(), "successor", "replay_buffer_kwargs"]
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         """``gradient_steps`` steps of the next-timestep TD loss; the mean loss is recorded."""
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
-        loss_fn = LOSSES[self.loss]
+        loss_fn = getattr(F, LOSSES[self.loss])
         losses = []
         for _ in range(gradient_steps):
             batch = self.replay_buffer.sample(batch_size)
@@ -94,6 +98,21 @@ class NextStepDQN(DQN):
     def sync_target(self) -> None:
         """Copy the online network into the target network."""
         self.q_net_target.load_state_dict(self.q_net.state_dict())
+
+    def state_dict(self) -> dict:
+        """Everything this learner needs to continue bit for bit (its checkpoint part)."""
+        return {
+            "policy": self.policy.state_dict(),
+            "optimizer": self.policy.optimizer.state_dict(),
+            "n_updates": self._n_updates,
+            "replay": self.replay_buffer.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.policy.optimizer.load_state_dict(state["optimizer"])
+        self._n_updates = state["n_updates"]
+        self.replay_buffer.load_state_dict(state["replay"])
 
 
 def link_successors(learners: Sequence[Sequence[NextStepDQN]]) -> None:

@@ -1,7 +1,7 @@
 """Decision rules, exact evaluation, exact best responses and equilibrium checks.
 
 A joint policy is a list over t = 0..h-1 of joint decision rules; a joint decision rule is a
-sequence over agents of stochastic rules ``[n_aoh_t^i, A^i]`` (see :mod:`sb3_sigma.statistic`).
+sequence over agents of stochastic rules ``[n_aoh_t^i, A^i]`` (see :mod:`sb3_sigma.core.statistic`).
 A deterministic OH policy of one agent is a list over t of int arrays ``[n_oh_t]`` of actions.
 """
 

@@ -3,7 +3,7 @@
 Two variants:
 
 * general (stochastic) policies: ``sigma[s, joint_aoh]`` (Def. 3.1.2, Eq. 3.1.14, 3.1.15), a float64
-  array ``[S, n_joint_aoh_t]``; joint AOH indices as in :mod:`sb3_sigma.histories`;
+  array ``[S, n_joint_aoh_t]``; joint AOH indices as in :mod:`sb3_sigma.core.histories`;
 * deterministic policies: ``sigma_oh[s, joint_oh]`` (Def. 3.1.3, Eq. 3.1.17), ``[S, n_joint_oh_t]``.
 
 A decision rule of agent i at t is ``[n_aoh_t^i, A^i]`` (rows are distributions over actions); a

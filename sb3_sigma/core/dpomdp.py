@@ -35,7 +35,7 @@ A state is a name, an index or ``*``. A joint action ``<ja>`` (likewise a joint 
 at 0; agents are numbered from 0 in messages, as everywhere in this package. Where a count is
 given instead of names, the names are generated (``s0, s1, ...`` for states, ``a0, ...`` and
 ``o0, ...`` per agent) and may be used like given ones. Agent names are accepted and dropped.
-The expected reward kept in :class:`~sb3_sigma.problem.DecPOMDP` is
+The expected reward kept in :class:`~sb3_sigma.core.problem.DecPOMDP` is
 ``R[s, ja] = sum_{s', jo} T[s, ja, s'] O[ja, s', jo] R(s, ja, s', jo)``, computed after the whole
 file is read, so it uses the final T and O.
 
@@ -52,7 +52,7 @@ quotes around names and keywords are dropped (``"tiger-left"``, ``values: "rewar
 Errors are one exception type, :class:`DpomdpError`, whose one-line message names the file and
 line (``dectiger.dpomdp:42: expected a state name or index, found 'tigr-left'``). Probabilities
 must lie in [0, 1]; at the end every ``T[s, ja, :]``, ``O[ja, s', :]`` and the start
-distribution must sum to 1 within :data:`~sb3_sigma.problem.PROBABILITY_TOLERANCE`; the message
+distribution must sum to 1 within :data:`~sb3_sigma.core.problem.PROBABILITY_TOLERANCE`; the message
 names the joint action by its individual action names, the state, and the last line that set
 that row.
 
@@ -65,25 +65,51 @@ index 2 for an agent with two actions, and has rows that do not sum to 1), so wi
 uniform), and (b) a distribution that does not sum to 1 is renormalised (an all-zero one becomes
 uniform). Everything else (unknown names, bad numbers, wrong row lengths, missing or misordered
 sections) is an error in both modes.
+
+A file must be UTF-8 text (a byte order mark is allowed); lines end with LF, CR LF or CR,
+and those alone are counted in line numbers. A byte that is not UTF-8 is an error naming
+its line and column. Numbers must be finite (``1e400`` is an error). Before any array is
+allocated, the declared counts are checked: a file whose T and O (and names) together would
+hold more than :data:`MAX_ENTRIES` numbers, or would not fit in the memory available, is refused
+with an error naming the line of the count that made it too large; so is an ``R:`` entry whose
+detailed rewards (depending on s' or jo) would outgrow those limits.
 """
 
 from __future__ import annotations
 
+import codecs
 import contextlib
+import math
 import re
 import warnings
 from pathlib import Path
 
 import numpy as np
 
-from .problem import PROBABILITY_TOLERANCE, DecPOMDP, ProblemError
+from ..errors import ProblemError, UserError
+from .machine import available_memory
+from .problem import PROBABILITY_TOLERANCE, DecPOMDP
 
-__all__ = ["DpomdpError", "parse_dpomdp", "read_dpomdp"]
+__all__ = ["MAX_ENTRIES", "DpomdpError", "parse_dpomdp", "read_dpomdp"]
 
-_NUMBER = r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?"
+MAX_ENTRIES = 2**31
+"""The most numbers the arrays T ``[S, JA, S]`` and O ``[JA, S, JO]`` of one file may hold
+together (16 GiB of float64), each name of a state, action or observation counting as
+``_NAME_ENTRIES`` numbers; also the most the detailed reward tables may hold. A file that
+declares more is refused before anything is allocated."""
+
+# Unambiguous (each number matches one way only), so that a failing match of a long row is
+# linear: with '\d+\.?\d*' a row of n integers followed by junk took 2**n steps.
+_NUMBER = r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?"
 _NUMBER_RE = re.compile(_NUMBER)
 _NUMBER_LINE_RE = re.compile(rf"{_NUMBER}(?:\s+{_NUMBER})*")
-_INDEX_RE = re.compile(r"\d+")
+_INDEX_RE = re.compile(r"[0-9]+")
+_MAX_DIGITS = 30  # an index or count with more significant digits reads as 10**_MAX_DIGITS
+_LINE_BREAK_RE = re.compile(r"\r\n|\r|\n")
+_LINE_BREAK_BYTES_RE = re.compile(rb"\r\n|\r|\n")
+_CHECK_MEMORY_ABOVE = 2**24  # numbers; smaller models are not checked against free memory
+_NAME_ENTRIES = 16  # the memory of a name (string, list slot, index entry) in 8-byte numbers
+_BYTES_PER_ENTRY = 9  # a float64, and a boolean temporary when the model is validated
 _QUOTED_RE = re.compile(r'"([^"]*)"')
 _DATA_START = frozenset("0123456789+-.")
 _KEYWORDS = ("uniform", "identity")
@@ -93,7 +119,7 @@ _MAX_SUM_WARNINGS = 10  # per distribution kind; the rest are summarised in one 
 _REWARD_CHUNK = 4_000_000  # floats per chunk when taking the expectation of detailed rewards
 
 
-class DpomdpError(ValueError):
+class DpomdpError(UserError, ValueError):
     """A ``.dpomdp`` file could not be read.
 
     ``str(error)`` is one line, ``FILE:LINE: expected X, found 'Y'`` (``FILE: ...`` when no
@@ -132,6 +158,14 @@ class _SkipEntry(Exception):
     """An entry with an out-of-range index, skipped when reading leniently."""
 
 
+class _RewardsTooLarge(Exception):
+    """The detailed reward tables would outgrow :data:`MAX_ENTRIES` or the memory."""
+
+    def __init__(self, pairs: int, entries: int, reason: str) -> None:
+        super().__init__(reason)
+        self.pairs, self.entries, self.reason = pairs, entries, reason
+
+
 def _quote(found: str | None) -> str:
     if found is None:
         return "end of file"
@@ -141,16 +175,17 @@ def _quote(found: str | None) -> str:
 
 
 def read_dpomdp(path: str | Path, strict: bool = True) -> DecPOMDP:
-    """Read a MADP ``.dpomdp`` file into a validated :class:`~sb3_sigma.problem.DecPOMDP`.
+    """Read a MADP ``.dpomdp`` file into a validated :class:`~sb3_sigma.core.problem.DecPOMDP`.
 
     :param path: the file.
     :param strict: ``False`` skips out-of-range entries and renormalises distributions that
         do not sum to 1, with a :class:`UserWarning` each, instead of raising (module docstring).
-    :raises DpomdpError: the file is malformed; the message names file and line.
+    :raises DpomdpError: the file is malformed (also: not UTF-8, or too large to hold in
+        memory); the message names file and line.
     :return: the problem, named after the file stem, with ``source`` the path.
     """
     path = Path(path)
-    text = path.read_text(encoding="utf-8-sig")
+    text = _decode(path.read_bytes(), str(path))
     problem, messages = _Reader(text, str(path), strict).read()
     _emit(messages)
     return problem
@@ -174,10 +209,81 @@ def _emit(messages: list[str]) -> None:
         warnings.warn(message, UserWarning, stacklevel=3)
 
 
-def _clean_lines(text: str, filename: str) -> list[tuple[int, str]]:
+def _decode(data: bytes, filename: str) -> str:
+    """The text of a file: UTF-8, after an optional byte order mark.
+
+    :raises DpomdpError: at the line and column of the first byte that is not UTF-8.
+    """
+    if data.startswith(codecs.BOM_UTF8):
+        data = data[len(codecs.BOM_UTF8) :]
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as error:
+        bad = error.start
+        breaks = list(_LINE_BREAK_BYTES_RE.finditer(data, 0, bad))
+        line_start = breaks[-1].end() if breaks else 0
+        column = len(data[line_start:bad].decode("utf-8", errors="replace")) + 1
+        message = (
+            f"the file is not UTF-8 text (byte 0x{data[bad]:02x} at column {column}); "
+            "save the file as UTF-8"
+        )
+        raise DpomdpError(
+            filename, len(breaks) + 1, "UTF-8 text", f"0x{data[bad]:02x}", message=message
+        ) from None
+
+
+def _to_int(token: str) -> int:
+    """The value of an index or count (ASCII digits); one with more than ``_MAX_DIGITS``
+    significant digits, larger than any valid index or count, reads as ``10**_MAX_DIGITS``
+    (``int()`` of a very long digit string is slow, and refused beyond 4300 digits)."""
+    digits = token.lstrip("0")
+    return int(digits or "0") if len(digits) <= _MAX_DIGITS else 10**_MAX_DIGITS
+
+
+def _too_large(entries: int) -> str | None:
+    """Why ``entries`` 8-byte numbers in all cannot be allocated, or ``None``."""
+    if entries > MAX_ENTRIES:
+        return f"more than the reader's limit of {MAX_ENTRIES:,} numbers ({_gib(MAX_ENTRIES)})"
+    if entries > _CHECK_MEMORY_ABOVE:
+        available = available_memory()
+        if _BYTES_PER_ENTRY * entries > available:
+            return f"more than fit in the {available / 2**30:.3g} GiB of memory available"
+    return None
+
+
+def _gib(entries: int) -> str:
+    """The memory of ``entries`` 8-byte numbers, for a message: '2.4e+04 GiB'."""
+    return f"{8 * float(min(entries, 10**300)) / 2**30:.3g} GiB"  # min(): float() stays finite
+
+
+def _size_text(tokens: list[str], found: int | list[str], what: str) -> str:
+    """A count as written ('99999999999 states', long ones shortened) or a list's length."""
+    if isinstance(found, list):
+        return f"{len(found)} {what}"
+    count = tokens[0]
+    if len(count) > 20:
+        count = f"{count[:12]}... ({len(count)} digits)"
+    return f"{count} {what}"
+
+
+def _names(found: int | list[str], prefix: str) -> list[str]:
+    """The names of a list, or ``prefix0, prefix1, ...`` for a count."""
+    return found if isinstance(found, list) else [f"{prefix}{i}" for i in range(found)]
+
+
+def _split_lines(text: str) -> list[str]:
+    """The lines of ``text``, ending at LF, CR LF or CR only (``str.splitlines`` also breaks
+    at form feeds and other separators, which editors do not count as lines)."""
+    lines = _LINE_BREAK_RE.split(text)
+    if len(lines) > 1 and not lines[-1]:
+        lines.pop()  # the text ends with a line break
+    return lines
+
+
+def _clean_lines(lines: list[str], filename: str) -> list[tuple[int, str]]:
     """Non-blank lines as (1-based number, text) with comments and double quotes removed."""
-    lines = []
-    for number, raw in enumerate(text.splitlines(), start=1):
+    cleaned = []
+    for number, raw in enumerate(lines, start=1):
         hash_at = raw.find("#")
         if hash_at >= 0:
             raw = raw[:hash_at]
@@ -185,8 +291,8 @@ def _clean_lines(text: str, filename: str) -> list[tuple[int, str]]:
             raw = _unquote(raw, number, filename)
         raw = raw.strip()
         if raw:
-            lines.append((number, raw))
-    return lines
+            cleaned.append((number, raw))
+    return cleaned
 
 
 def _unquote(raw: str, number: int, filename: str) -> str:
@@ -245,19 +351,44 @@ class _RewardTable:
             self.base[pairs] = value
             self.block_of[pairs] = -1
             return
-        ids = self.block_of[pairs]
-        fresh = ids < 0
+        fresh = self.block_of[pairs] < 0
         if fresh.any():
-            new_ids = self._allocate(int(fresh.sum()))
+            new_ids = self._allocate(int(fresh.sum()))  # may renumber the blocks in use
+            ids = self.block_of[pairs]
             self.blocks[new_ids] = self.base[pairs][fresh][:, None, None]
             ids[fresh] = new_ids
             self.block_of[pairs] = ids
+        else:
+            ids = self.block_of[pairs]
         self.blocks[np.ix_(ids.ravel(), s_next, jo)] = value
 
     def _allocate(self, count: int) -> np.ndarray:
+        """Ids of ``count`` new blocks, growing the table (by doubling where that fits).
+
+        :raises _RewardsTooLarge: the table would exceed :data:`MAX_ENTRIES` or the memory.
+        """
         needed = self.n_blocks + count
+        if needed > len(self.blocks) and self.n_blocks > 0:
+            # blocks of pairs since set everywhere again ('R: ... : * : * : r') are free:
+            # keep the ones in use, renumbered from 0, so that at most S*JA are ever needed
+            live = self.block_of >= 0
+            kept = self.block_of[live]
+            self.blocks[: len(kept)] = self.blocks[kept]
+            self.block_of[live] = np.arange(len(kept))
+            self.n_blocks = len(kept)
+            needed = self.n_blocks + count
         if needed > len(self.blocks):
-            grown = np.zeros((max(needed, 2 * len(self.blocks)), *self.blocks.shape[1:]))
+            per_block = self.n_states * self.n_joint_observations
+            reason = _too_large(needed * per_block)
+            if reason is not None:
+                raise _RewardsTooLarge(needed, needed * per_block, reason)
+            size = min(max(needed, 2 * len(self.blocks)), self.block_of.size)
+            if _too_large(size * per_block) is not None:
+                size = needed
+            try:
+                grown = np.zeros((size, *self.blocks.shape[1:]))
+            except MemoryError:
+                raise _RewardsTooLarge(needed, size * per_block, "not enough memory") from None
             grown[: self.n_blocks] = self.blocks[: self.n_blocks]
             self.blocks = grown
         ids = np.arange(self.n_blocks, needed)
@@ -283,10 +414,13 @@ class _Reader:
         self.filename = filename
         self.strict = strict
         self.messages: list[str] = []
-        self.lines = _clean_lines(text, filename)
-        self.last_line = max(1, text.count("\n") + (0 if text.endswith("\n") else 1))
+        raw_lines = _split_lines(text)
+        self.lines = _clean_lines(raw_lines, filename)
+        self.last_line = max(1, len(raw_lines))
         self.pos = 0
         self.cache: dict[tuple[str, str], np.ndarray] = {}
+        self.n_names = 0  # states, actions and observations declared so far (check_size)
+        self.size_line = 1  # the line of the last count read
 
     # ----------------------------------------------------------------- errors and warnings
 
@@ -339,11 +473,19 @@ class _Reader:
     def read(self) -> tuple[DecPOMDP, list[str]]:
         self.read_preamble()
         S, JA, JO = self.n_states, self.n_joint_actions, self.n_joint_observations
-        self.T = np.zeros((S, JA, S))
-        self.O = np.zeros((JA, S, JO))
-        self.T_lines = np.zeros((S, JA), dtype=np.int64)  # last line that set each row
-        self.O_lines = np.zeros((JA, S), dtype=np.int64)
-        self.rewards = _RewardTable(S, JA, JO)
+        try:  # check_size has refused models beyond the memory, where it could tell
+            self.T = np.zeros((S, JA, S))
+            self.O = np.zeros((JA, S, JO))
+            self.T_lines = np.zeros((S, JA), dtype=np.int64)  # last line that set each row
+            self.O_lines = np.zeros((JA, S), dtype=np.int64)
+            self.rewards = _RewardTable(S, JA, JO)
+        except MemoryError:
+            message = (
+                f"the model's arrays T and O ({_gib(S * JA * S + JA * S * JO)}) could not be "
+                "allocated: not enough memory; check the counts of states, actions and "
+                "observations"
+            )
+            raise self.error(self.size_line, "a model that fits in memory", None, message) from None
         handlers = {"T": self.transition_entry, "O": self.observation_entry}
         handlers["R"] = self.reward_entry
         while (item := self.peek()) is not None:
@@ -378,6 +520,13 @@ class _Reader:
         R = self.rewards.expected(self.T, self.O)
         if self.cost:
             R = -R
+        if not np.isfinite(R).all():  # finite rewards near 1e308 can still sum to infinity
+            s, ja = np.argwhere(~np.isfinite(R))[0]
+            message = (
+                f"the expected reward of joint action {self.joint_action_name(ja)} in state "
+                f"{self.state_names[s]} is not finite; use rewards well below 1e308"
+            )
+            raise self.error(None, "finite rewards", None, message=message)
         problem = DecPOMDP(
             name=Path(self.filename).stem,
             state_names=self.state_names,
@@ -401,7 +550,7 @@ class _Reader:
         line, _, rest = self.section(("agents",))
         tokens = rest.split()
         if len(tokens) == 1 and _is_index(tokens[0]):
-            n_agents = int(tokens[0])
+            n_agents = _to_int(tokens[0])
         else:
             n_agents = len(self.names(tokens, line, "agent"))
         if n_agents < 2:
@@ -419,12 +568,16 @@ class _Reader:
         self.cost = rest == "cost"
 
         line, _, rest = self.section(("states",))
-        self.state_names = self.names_or_count(rest.split(), line, "state", "s")
+        tokens = rest.split()
+        states = self.count_or_names(tokens, line, "state")
+        self.n_states = states if isinstance(states, int) else len(states)
+        self.check_size(line, _size_text(tokens, states, "states"), self.n_states, 1, 1)
+        self.state_names = _names(states, "s")
         self.state_index = {name: i for i, name in enumerate(self.state_names)}
-        self.n_states = len(self.state_names)
 
         self.read_start()
         self.action_names = self.per_agent("actions", "action", "a")
+        self.n_joint_actions = math.prod(len(names) for names in self.action_names)
         self.observation_names = self.per_agent("observations", "observation", "o")
         self.action_index = [{n: i for i, n in enumerate(names)} for names in self.action_names]
         self.observation_index = [
@@ -432,8 +585,32 @@ class _Reader:
         ]
         self.n_actions = tuple(len(names) for names in self.action_names)
         self.n_observations = tuple(len(names) for names in self.observation_names)
-        self.n_joint_actions = int(np.prod(self.n_actions))
-        self.n_joint_observations = int(np.prod(self.n_observations))
+        self.n_joint_actions = math.prod(self.n_actions)
+        self.n_joint_observations = math.prod(self.n_observations)
+
+    def check_size(self, line: int, what: str, count: int, ja: int, jo: int) -> None:
+        """Refuse, before their names or arrays are allocated, ``count`` more states, actions
+        or observations that would make the model too large.
+
+        :param what: the count as read, for the message ('99999999999 states').
+        :param count: how many states, actions or observations that line declares.
+        :param ja: the joint actions known so far (agents not read yet count 1), likewise
+            ``jo``; so T and O hold at least the numbers counted here.
+        """
+        self.n_names += count
+        self.size_line = line
+        S = self.n_states
+        numbers = S * ja * S + ja * S * jo
+        entries = numbers + _NAME_ENTRIES * self.n_names
+        reason = _too_large(entries)
+        if reason is not None:
+            message = (
+                f"{what} make the model too large: it would take at least {_gib(entries)} "
+                f"({float(min(numbers, 10**300)):.3g} numbers in T and O, "
+                f"{float(self.n_names):.3g} names), {reason}; check the counts of states, "
+                "actions and observations"
+            )
+            raise self.error(line, "a model that fits in memory", what, message=message)
 
     def names(self, tokens: list[str], line: int, what: str) -> list[str]:
         """A list of distinct names (not numbers, not '*')."""
@@ -448,13 +625,14 @@ class _Reader:
             raise self.error(line, f"a number of {what}s or a list of {what} names", None)
         return list(tokens)
 
-    def names_or_count(self, tokens: list[str], line: int, what: str, prefix: str) -> list[str]:
-        """Names from a list, or generated names ``prefix0, prefix1, ...`` from a count."""
+    def count_or_names(self, tokens: list[str], line: int, what: str) -> int | list[str]:
+        """A count (names are generated from it by :func:`_names` once the size is checked),
+        or a list of names."""
         if len(tokens) == 1 and _is_index(tokens[0]):
-            count = int(tokens[0])
+            count = _to_int(tokens[0])
             if count < 1:
                 raise self.error(line, f"at least one {what}", tokens[0])
-            return [f"{prefix}{i}" for i in range(count)]
+            return count
         return self.names(tokens, line, what)
 
     def per_agent(self, section: str, what: str, prefix: str) -> list[list[str]]:
@@ -464,6 +642,7 @@ class _Reader:
             expected = f"the end of the line after '{section}:' (one line per agent follows)"
             raise self.error(line, expected, rest)
         result = []
+        n_joint = 1  # joint actions (observations) of the agents read so far
         for agent in range(self.n_agents):
             line, found = self.found_here()
             item = self.peek()
@@ -471,7 +650,16 @@ class _Reader:
                 expected = f"the {what}s of agent {agent} (a count or names, one line per agent)"
                 raise self.error(line, expected, found if item is None else item[1])
             self.pos += 1
-            result.append(self.names_or_count(item[1].split(), line, what, prefix))
+            tokens = item[1].split()
+            names = self.count_or_names(tokens, line, what)
+            count = names if isinstance(names, int) else len(names)
+            n_joint *= count
+            what_count = _size_text(tokens, names, f"{what}s of agent {agent}")
+            if section == "actions":
+                self.check_size(line, what_count, count, n_joint, 1)
+            else:
+                self.check_size(line, what_count, count, self.n_joint_actions, n_joint)
+            result.append(_names(names, prefix))
         return result
 
     def read_start(self) -> None:
@@ -533,9 +721,9 @@ class _Reader:
         if field == "*":
             result = np.arange(S)
         elif _is_index(field):
-            if int(field) >= S:
+            if _to_int(field) >= S:
                 self.out_of_range(line, f"a state index in 0..{S - 1}", field)
-            result = np.array([int(field)])
+            result = np.array([_to_int(field)])
         elif field in self.state_index:
             result = np.array([self.state_index[field]])
         else:
@@ -556,13 +744,13 @@ class _Reader:
         if cached is not None:
             return cached
         tokens = field.split()
-        n_joint = int(np.prod(sizes))
+        n_joint = math.prod(sizes)
         if len(tokens) == 1 and tokens[0] == "*":
             result = np.arange(n_joint)
         elif len(tokens) == 1 and _is_index(tokens[0]):
-            if int(tokens[0]) >= n_joint:
+            if _to_int(tokens[0]) >= n_joint:
                 self.out_of_range(line, f"a joint {what} index in 0..{n_joint - 1}", tokens[0])
-            result = np.array([int(tokens[0])])
+            result = np.array([_to_int(tokens[0])])
         elif len(tokens) == self.n_agents:
             components = [
                 self.component(token, agent, line, what, sizes[agent], name_index[agent])
@@ -582,9 +770,9 @@ class _Reader:
         if token == "*":
             return np.arange(size)
         if _is_index(token):
-            if int(token) >= size:
+            if _to_int(token) >= size:
                 self.out_of_range(line, f"an {what} index of agent {agent} in 0..{size - 1}", token)
-            return np.array([int(token)])
+            return np.array([_to_int(token)])
         if token in name_index:
             return np.array([name_index[token]])
         raise self.error(line, f"an {what} name or index of agent {agent}", token)
@@ -596,6 +784,8 @@ class _Reader:
         if not _NUMBER_RE.fullmatch(field):
             raise self.error(line, f"{what} (a number)", field)
         number = float(field)
+        if not math.isfinite(number):
+            raise self.error(line, f"{what} (a number of at most about 1e308)", field)
         if probability and not 0.0 <= number <= 1.0 + PROBABILITY_TOLERANCE:
             raise self.error(line, "a probability in [0, 1]", field)
         return number
@@ -618,9 +808,12 @@ class _Reader:
         rows_read, counts = [], []
         for line, text in block:
             if not _NUMBER_LINE_RE.fullmatch(text):
-                bad = next(t for t in text.split() if not _NUMBER_RE.fullmatch(t))
+                bad = next((t for t in text.split() if not _NUMBER_RE.fullmatch(t)), text)
                 raise self.error(line, "a number", bad)
             values = np.array(text.split(), dtype=float)
+            if not np.isfinite(values).all():
+                bad = text.split()[int(np.argmin(np.isfinite(values)))]
+                raise self.error(line, "a number of at most about 1e308", bad)
             outside = (values < 0) | (values > 1 + PROBABILITY_TOLERANCE)
             if probability and outside.any():
                 bad = text.split()[int(np.argmax(outside))]
@@ -703,6 +896,17 @@ class _Reader:
             raise self.form_error(line, forms, fields, "O")
 
     def reward_entry(self, line: int, fields: list[str], block) -> None:
+        try:
+            self.set_rewards(line, fields, block)
+        except _RewardsTooLarge as error:
+            message = (
+                "rewards that depend on the end state or the joint observation, for "
+                f"{error.pairs:,} (state, joint action) pairs, would take {_gib(error.entries)}"
+                f", {error.reason}; give rewards per state and joint action ('R: ja : s : r')"
+            )
+            raise self.error(line, "rewards that fit in memory", None, message=message) from None
+
+    def set_rewards(self, line: int, fields: list[str], block) -> None:
         S, JO = self.n_states, self.n_joint_observations
         all_states, all_jo = np.arange(S), np.arange(JO)
         n = len(fields)

@@ -1,29 +1,30 @@
-"""Experiment files: the TOML configs in ``experiments/`` and the ``train.py`` settings they hold.
+"""Experiment files: the TOML configs in ``experiments/`` and the run settings they hold.
 
 An experiment file (TOML, ``experiments/table9.1.toml``) names the thesis table it reproduces,
-the seeds, the ``train.py`` settings shared by every configuration (``[settings]``), the budgets
-(``[budget.thesis]``, ``[budget.quick]``), and one ``[[configuration]]`` per column of the thesis's
-table with the thesis's numbers beside it (SPEC section 6). Keys are ``train.py`` flags without
-the dashes (``learning-rate`` or ``learning_rate``); precedence, lowest first: ``[settings]``,
-the configuration, the budget, ``--set KEY=VALUE`` on the command line.
+the seeds, the run settings shared by every configuration (``[settings]``), optional budgets of
+its own (``[budget.NAME]``), and one ``[[configuration]]`` per column of the thesis's table with
+the thesis's numbers beside it (SPEC section 6). Every file has the budgets of
+``sb3_sigma/experiments/budgets.toml``: ``thesis`` (the ``train.py`` defaults) and ``quick``; a
+file's own ``[budget.NAME]`` replaces a shared one of that name, or, with ``extends = "quick"``,
+adds its settings to that shared budget. Keys are ``train.py`` flags
+without the dashes (``learning-rate`` or ``learning_rate``), checked against the one schema of run
+settings (:mod:`sb3_sigma.learning.config`); precedence, lowest first: ``[settings]``, the
+configuration, the budget, ``--set KEY=VALUE`` on the command line.
 
-:func:`load_experiment` reads and checks a file into an :class:`Experiment`. Settings are checked
-against ``train.py``'s own parser: :func:`resolve_settings` merges one configuration's settings
-under a budget, :func:`to_arguments` turns them into ``train.py`` flags and
-:func:`parse_run_config` builds the run config ``train.py`` would. :func:`is_thesis_budget` and
-:func:`budget_text` tell whether, and say how, a run has the thesis's budget (SPEC section 3).
-Running the configurations is :mod:`sb3_sigma.sweep`'s job.
+:func:`load_experiment` reads and checks a file into an :class:`Experiment`;
+:func:`resolve_settings` merges one configuration's settings under a budget and
+:func:`run_config` builds and validates its run config. :func:`budget_text` says how outputs
+name a budget (:func:`~sb3_sigma.learning.config.is_thesis_budget` tells whether a run has the
+thesis's). Running the configurations is :mod:`sb3_sigma.experiments.sweep`'s job.
 """
 
 from __future__ import annotations
 
-import argparse
-import functools
-import importlib.util
 import re
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -32,32 +33,15 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-from .config import ConfigError, RunConfig
-from .problem import BUILT_IN
-
-#: Settings a sweep sets itself for every run; an experiment file may not name them.
-MANAGED = ("seed", "log_dir", "name", "torch_threads", "progress", "resume")
-
-#: The settings that make up a run's cost and learning dynamics: a run has the thesis's budget
-#: only when all of them have the thesis's values (the ``train.py`` defaults).
-BUDGET_KEYS = (
-    "iterations", "learning_rate", "batch_size", "buffer_size", "learning_starts",
-    "target_update_interval", "epsilon", "gamma", "loss", "max_grad_norm", "reward_scale",
-    "eval_interval", "eval_episodes", "final_eval_episodes",
-)  # fmt: skip
+from ..core.problems import BUILT_IN
+from ..errors import ConfigError
+from ..learning.config import MANAGED_KEYS, RunConfig, coerce, field_name
 
 EXPERIMENT_KEYS = {"experiment", "title", "seeds", "first_seed", "settings", "budget"}
 EXPERIMENT_KEYS |= {"configuration", "group", "description"}
 CONFIGURATION_KEYS = {"name", "group", "thesis", "description"}
 THESIS_KEYS = {"mean", "std", "optimal", "runs", "source"}
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
-
-
-class SweepError(ValueError):
-    """A sweep folder that is missing, in use, or was made with other settings.
-
-    Also raised when there is no ``train.py`` beside the package (:func:`train_script`).
-    """
 
 
 # --- the experiment file ----------------------------------------------------------------------
@@ -150,10 +134,18 @@ def load_experiment(path: str | Path) -> Experiment:
     budgets_table = data.get("budget", {})
     if not isinstance(budgets_table, dict):
         raise ConfigError(f"{where}: [budget] must be a table of budgets")
-    budgets: dict[str, dict[str, Any]] = {"thesis": {}}  # the train.py defaults
+    budgets = shared_budgets()
+    shared = dict(budgets)
     for budget, table in budgets_table.items():
         _check_name(budget, f"{where}: budget")
-        budgets[budget] = _settings(table, f"{where} [budget.{budget}]")
+        here = f"{where} [budget.{budget}]"
+        table = dict(table) if isinstance(table, dict) else table
+        base = table.pop("extends", None) if isinstance(table, dict) else None
+        if base is not None and base not in shared:
+            raise ConfigError(
+                f"{here}: extends {base!r}, but the shared budgets are {', '.join(shared)}"
+            )
+        budgets[budget] = {**(shared[base] if base else {}), **_settings(table, here)}
     groups = _groups(data.get("group", []), where)
     entries = data.get("configuration", [])
     if not isinstance(entries, list) or not entries:
@@ -271,128 +263,66 @@ def _configuration(entry: Any, groups: dict, where: str) -> Configuration:
     )
 
 
-# --- from settings to train.py arguments -------------------------------------------------------
+# --- settings -------------------------------------------------------------------------------
 
 
-def train_script() -> Path:
-    """``train.py`` of this checkout (the package is installed editable from the repository).
-
-    :raises SweepError: no ``train.py`` beside the package.
-    """
-    script = Path(__file__).resolve().parents[1] / "train.py"
-    if not script.is_file():
-        raise SweepError(
-            f"no {script}: sweeps run train.py from the repository checkout; install the "
-            "package with pip install -e . from the repository"
-        )
-    return script
-
-
-@functools.lru_cache(maxsize=1)
-def _train_parser() -> argparse.ArgumentParser:
-    spec = importlib.util.spec_from_file_location("_sb3_sigma_train_script", train_script())
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.build_parser()
-
-
-@functools.lru_cache(maxsize=1)
-def _flags() -> dict[str, argparse.Action]:
-    """Every spelling of a ``train.py`` flag (``learning-rate``, ``learning_rate``, aliases)."""
-    actions: dict[str, argparse.Action] = {}
-    for action in _train_parser()._actions:
-        if not action.option_strings or action.dest == "help":
-            continue
-        actions[action.dest] = action
-        for option in action.option_strings:
-            actions[option.lstrip("-")] = action
-            actions[option.lstrip("-").replace("-", "_")] = action
-    return actions
+def shared_budgets() -> dict[str, dict[str, Any]]:
+    """The budgets every experiment file has (``budgets.toml`` beside this module)."""
+    text = resources.files(__package__).joinpath("budgets.toml").read_text()
+    where = "sb3_sigma/experiments/budgets.toml"
+    return {
+        name: _settings(table, f"{where} [{name}]") for name, table in tomllib.loads(text).items()
+    }
 
 
 def _settings(table: Any, where: str) -> dict[str, Any]:
-    """Check a table of ``train.py`` settings; keys become argparse destinations."""
+    """Check a table of run settings; keys become :class:`RunConfig` field names."""
     if not isinstance(table, dict):
         raise ConfigError(f"{where}: expected a table of train.py settings, got {table!r}")
-    flags = _flags()
     settings: dict[str, Any] = {}
     for key, value in table.items():
-        action = flags.get(key)
-        if action is None:
+        name = field_name(key)
+        if name is None:
             raise ConfigError(
                 f"{where}: unknown setting {key!r}; settings are train.py flags (see "
                 "python train.py --help), e.g. learning-rate = 0.01"
             )
-        if action.dest in MANAGED:
+        if name in MANAGED_KEYS:
             raise ConfigError(f"{where}: {key} is set by the sweep itself; remove it")
         if isinstance(value, dict):
             raise ConfigError(f"{where}: {key} must be a value, not a table")
-        settings[action.dest] = value
+        try:
+            settings[name] = coerce(name, value)
+        except ConfigError as error:
+            raise ConfigError(f"{where}: {error}") from None
     return settings
 
 
-def parse_assignments(assignments: Sequence[str]) -> dict[str, str]:
-    """``--set KEY=VALUE`` pairs as settings (values stay text, parsed as ``train.py`` would).
+def parse_assignments(assignments: Sequence[str]) -> dict[str, Any]:
+    """``--set KEY=VALUE`` pairs as settings, each value parsed and checked.
 
     :param assignments: the ``KEY=VALUE`` texts; a key may be any spelling of a flag.
-    :return: the settings by argparse destination.
-    :raises ConfigError: no ``=``, unknown or managed key.
+    :return: the settings by field name.
+    :raises ConfigError: no ``=``, unknown or managed key, a bad value.
     """
     table = {}
     for text in assignments:
         key, equals, value = text.partition("=")
         if not equals or not key.strip():
             raise ConfigError(f"--set expects KEY=VALUE, got {text!r}")
-        table[key.strip().lstrip("-")] = value.strip()
+        table[key.strip()] = value.strip()
     return _settings(table, "--set")
 
 
-def _argument_text(value: Any) -> str:
-    """A setting's value as ``train.py`` reads it: a list becomes comma-separated text."""
-    if isinstance(value, list):
-        return ",".join(str(item) for item in value)
-    return str(value)
+def run_config(settings: dict[str, Any], where: str) -> RunConfig:
+    """The validated run config of settings (by field name), every other field its default.
 
-
-def to_arguments(settings: dict[str, Any]) -> list[str]:
-    """``train.py`` flags for settings, in the parser's order, e.g. ``["--iterations", "500"]``.
-
-    :param settings: settings by argparse destination.
-    :return: the flags and their values; a switch appears only when it is on.
-    :raises ConfigError: a switch given something other than true or false.
+    :raises ConfigError: an impossible combination, with ``where`` in front.
     """
-    arguments: list[str] = []
-    for action in _train_parser()._actions:
-        if action.dest not in settings:
-            continue
-        value = settings[action.dest]
-        flag = action.option_strings[0]
-        if action.nargs == 0:  # store_true / store_false
-            if not isinstance(value, bool):
-                raise ConfigError(f"{flag} is a switch: give true or false, got {value!r}")
-            if value == action.const:
-                arguments.append(flag)
-            continue
-        arguments += [flag, _argument_text(value)]
-    return arguments
-
-
-def parse_run_config(arguments: list[str], where: str) -> RunConfig:
-    """The run config ``train.py`` would build from these flags, validated.
-
-    :param arguments: ``train.py`` flags, e.g. from :func:`to_arguments`.
-    :param where: what the flags come from, at the front of an error.
-    :raises ConfigError: a flag ``train.py`` would reject, with ``where`` in front.
-    """
-    from .cli import UsageError
-
     try:
-        namespace = _train_parser().parse_args(arguments)
-        settings = {k: v for k, v in vars(namespace).items() if k != "resume"}
         return RunConfig(**settings).validate()
-    except (UsageError, ConfigError) as error:
-        message = str(error).replace(" (see 'train.py --help')", "")
-        raise ConfigError(f"{where}: {message}") from None
+    except ConfigError as error:
+        raise ConfigError(f"{where}: {error}") from None
 
 
 def _absolute_problem(settings: dict[str, Any]) -> dict[str, Any]:
@@ -431,15 +361,6 @@ def resolve_settings(
 
 
 # --- budgets ----------------------------------------------------------------------------------
-
-
-def is_thesis_budget(config: RunConfig) -> bool:
-    """Whether every cost and dynamics setting has the thesis's value (SPEC section 3).
-
-    :param config: a run's config.
-    """
-    thesis = RunConfig()
-    return all(getattr(config, key) == getattr(thesis, key) for key in BUDGET_KEYS)
 
 
 def budget_text(budget: str, thesis_budget: bool) -> str:

@@ -1,0 +1,52 @@
+"""How good a greedy joint policy is: its exact value, a simulated mean, whether it is optimal and
+whether it is an equilibrium (the numbers every evaluation of a run reports)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from ..errors import EnumerationTooLarge
+from .policy import evaluate, is_equilibrium
+from .problem import DecPOMDP
+from .problems import DECTIGER_OPTIMUM
+from .simulate import simulate_returns
+from .solve import solve
+
+#: A policy is called optimal when its exact value is within this of the optimum (the published
+#: Dec-Tiger values have 4 decimals).
+OPTIMAL_TOLERANCE = 1e-4
+
+#: The optimum is computed by enumeration only when it is this cheap (a fraction of a second).
+OPTIMUM_MAX_POLICIES = 5_000
+
+
+def known_optimum(problem: DecPOMDP, horizon: int) -> float | None:
+    """The optimal value when it is published (built-in Dec-Tiger) or cheap to compute."""
+    builtin_dectiger = problem.name == "dectiger" and problem.source == "built-in"
+    if builtin_dectiger and problem.discount == 1.0 and horizon in DECTIGER_OPTIMUM:
+        return DECTIGER_OPTIMUM[horizon]
+    try:
+        return solve(problem, horizon, max_policies=OPTIMUM_MAX_POLICIES).value
+    except EnumerationTooLarge:
+        return None
+
+
+def evaluate_policy(
+    problem: DecPOMDP,
+    policy: Sequence[Sequence[np.ndarray]],
+    episodes: int,
+    optimum: float | None,
+    rng: np.random.Generator,
+) -> dict:
+    """Simulated mean over ``episodes``, exact value, optimal (``None``: unknown), equilibrium."""
+    exact = evaluate(problem, policy)
+    returns = simulate_returns(problem, policy, episodes, rng)
+    return {
+        "mean_reward": float(returns.mean()),
+        "std_reward": float(returns.std()),
+        "exact_value": float(exact),
+        "optimal": None if optimum is None else bool(exact >= optimum - OPTIMAL_TOLERANCE),
+        "equilibrium": bool(is_equilibrium(problem, policy)),
+    }

@@ -1,0 +1,428 @@
+"""Run settings: one dataclass, :class:`RunConfig`, and the one schema of every setting.
+
+Each field of :class:`RunConfig` carries a :class:`Setting` in its metadata: its help text, its
+kind, choices and bounds. Everything else is generated from it:
+
+- ``train.py``'s flags (:func:`add_arguments`): ``--learning-rate`` for ``learning_rate``;
+- the checks of experiment-file keys and ``--set KEY=VALUE`` (:func:`coerce`, :func:`field_name`);
+- the flags a sweep passes to ``train.py`` (:func:`to_arguments`);
+- :meth:`RunConfig.validate`, whose messages name the flags.
+
+Defaults are the thesis's settings (SPEC section 3, Table 5.4, chapter 9).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..errors import ConfigError
+from .exploration import STRATEGIES
+
+LEARNERS = ("idqn", "sigma", "sigma-delta")
+NETS = ("small", "large")
+STATISTICS = ("aoh", "oh")
+#: Loss name -> the ``torch.nn.functional`` function that computes it.
+LOSSES = {"mse": "mse_loss", "huber": "smooth_l1_loss"}
+
+#: Strategies whose decision rules are deterministic (the only ones the OH statistic allows).
+DETERMINISTIC_EXPLORATIONS = ("individual-rules", "joint-rules", "sequenced")
+
+#: Which exploration strategies each learner can use (thesis chapters 6 to 9).
+VALID_COMBINATIONS = {
+    "idqn": ("individual-actions", "individual-rules", "joint-rules"),
+    "sigma": ("individual-actions", "individual-rules", "joint-rules"),
+    "sigma-delta": ("sequenced",),
+}
+
+#: Hidden layer size of the large net per timestep (thesis section 5.3: 0, 10, 100); later
+#: timesteps keep 100 (our choice: the thesis only trains h = 3).
+LARGE_HIDDEN = (0, 10, 100)
+
+KINDS = ("int", "float", "str", "ints", "names", "switch")
+
+
+@dataclass(frozen=True)
+class Setting:
+    """What one :class:`RunConfig` field accepts.
+
+    :param help: the flag's help text.
+    :param kind: ``int``, ``float``, ``str``, ``ints`` / ``names`` (comma-separated lists of
+        integers / names), or ``switch`` (a flag without a value).
+    :param choices: the allowed values of a ``str`` setting.
+    :param minimum: the smallest allowed value (of every item, for ``ints``).
+    :param maximum: the largest allowed value.
+    :param above: values must be strictly greater than this.
+    :param optional: ``None`` is allowed (``none`` on the command line).
+    :param aliases: further flags for the same setting.
+    :param budget: part of a run's budget: a run has the thesis's budget only when every budget
+        setting has its default (:func:`is_thesis_budget`).
+    :param managed: set by a sweep for every run; an experiment file may not set it.
+    """
+
+    help: str
+    kind: str
+    choices: tuple[str, ...] | None = None
+    minimum: float | None = None
+    maximum: float | None = None
+    above: float | None = None
+    optional: bool = False
+    aliases: tuple[str, ...] = ()
+    budget: bool = False
+    managed: bool = False
+
+
+def _setting(default: Any, help: str, kind: str, **options: Any) -> Any:
+    return field(default=default, metadata={"setting": Setting(help, kind, **options)})
+
+
+@dataclass
+class RunConfig:
+    """Every setting of one training run; the defaults reproduce the thesis.
+
+    Each field's help, kind and bounds are in its :class:`Setting` (``train.py --help`` prints
+    them).
+    """
+
+    problem: str = _setting("dectiger", "built-in name or .dpomdp path", "str")
+    horizon: int = _setting(3, "planning horizon h (an iteration is one episode of h steps)",
+                            "int", minimum=1)  # fmt: skip
+    discount: float | None = _setting(None, "override the problem's discount", "float",
+                                      above=0.0, maximum=1.0, optional=True)  # fmt: skip
+    learner: str = _setting("sigma-delta", "i-DQN, sigma-DQN or sigma-delta-DQN", "str",
+                            choices=LEARNERS)  # fmt: skip
+    exploration: str = _setting("sequenced", "exploration strategy", "str", choices=STRATEGIES)
+    net: str = _setting("large", "small (linear) or large (hidden layer of 0, 10, 100 per t)",
+                        "str", choices=NETS)  # fmt: skip
+    hidden_sizes: list[int] | None = _setting(
+        None, "hidden size per timestep, e.g. 0,10,100 (overrides --net)", "ints",
+        minimum=0, optional=True,
+    )  # fmt: skip
+    statistic: str = _setting(
+        "aoh", "sigma over (state, joint AOH), Eq. 3.1.15, or over (state, joint OH), Eq. 3.1.17, "
+        "for deterministic rules", "str", choices=STATISTICS,
+    )  # fmt: skip
+    iterations: int = _setting(1_000_000, "training iterations (episodes)", "int", minimum=1,
+                               budget=True)  # fmt: skip
+    seed: int = _setting(0, "seed of everything random in the run", "int", minimum=0,
+                         managed=True)  # fmt: skip
+    learning_rate: float = _setting(1e-3, "RMSprop step size", "float", above=0.0, budget=True)
+    batch_size: int = _setting(50, "minibatch size of each gradient step", "int", minimum=1,
+                               budget=True)  # fmt: skip
+    buffer_size: int = _setting(20_000, "replay memory per learner (FIFO)", "int", minimum=1,
+                                aliases=("--memory-size",), budget=True)  # fmt: skip
+    learning_starts: int = _setting(5_000, "gradient steps start once the memory holds this many "
+                                    "episodes", "int", minimum=1, budget=True)  # fmt: skip
+    target_update_interval: int = _setting(10_000, "iterations between target copies", "int",
+                                           minimum=1, budget=True)  # fmt: skip
+    epsilon: float = _setting(0.1, "exploration probability (constant)", "float", minimum=0.0,
+                              maximum=1.0, budget=True)  # fmt: skip
+    gamma: float = _setting(1.0, "discount of the TD target", "float", minimum=0.0, maximum=1.0,
+                            budget=True)  # fmt: skip
+    loss: str = _setting("mse", "TD loss", "str", choices=tuple(LOSSES), budget=True)
+    max_grad_norm: float | None = _setting(None, "gradient clipping norm (off by default)",
+                                           "float", above=0.0, optional=True,
+                                           budget=True)  # fmt: skip
+    reward_scale: float = _setting(1.0, "multiply rewards before learning", "float", above=0.0,
+                                   budget=True)  # fmt: skip
+    eval_interval: int = _setting(1_000, "iterations between evaluations", "int", minimum=1,
+                                  budget=True)  # fmt: skip
+    eval_episodes: int = _setting(100, "simulated greedy episodes per evaluation", "int",
+                                  minimum=1, budget=True)  # fmt: skip
+    final_eval_episodes: int = _setting(10_000, "simulated greedy episodes of the final "
+                                        "evaluation", "int", minimum=1, budget=True)  # fmt: skip
+    force_policy: list[str] | None = _setting(
+        None, "force both agents into this action sequence first, e.g. OL,Li,Li", "names",
+        optional=True,
+    )  # fmt: skip
+    force_max_iterations: int = _setting(100_000, "upper bound on the forcing phase", "int",
+                                         minimum=1)  # fmt: skip
+    checkpoint_interval: int = _setting(0, "iterations between checkpoints, 0 = only at the end",
+                                        "int", minimum=0)  # fmt: skip
+    max_memory: float | None = _setting(
+        None, "refuse to start when the run would need more than this many GB (default: the "
+        "memory available)", "float", above=0.0, optional=True,
+    )  # fmt: skip
+    torch_threads: int = _setting(1, "threads torch may use", "int", minimum=1, managed=True)
+    log_dir: str = _setting("runs", "folder of run folders", "str", managed=True)
+    name: str | None = _setting(None, "run folder name (default: from the settings and seed)",
+                                "str", optional=True, managed=True)  # fmt: skip
+    progress: bool = _setting(True, "progress bar", "switch", managed=True)
+
+    def validate(self) -> RunConfig:
+        """Reject impossible settings with one message naming the flag and the fix.
+
+        :raises ConfigError: the first problem found.
+        """
+        for f in dataclasses.fields(self):
+            _check(f.name, getattr(self, f.name))
+        if self.exploration not in VALID_COMBINATIONS[self.learner]:
+            combos = "; ".join(f"{k}: {', '.join(v)}" for k, v in VALID_COMBINATIONS.items())
+            raise ConfigError(
+                f"--learner {self.learner} cannot use --exploration {self.exploration}; "
+                f"valid combinations are {combos}"
+            )
+        if self.statistic == "oh" and (
+            not self.uses_sigma or self.exploration not in DETERMINISTIC_EXPLORATIONS
+        ):
+            raise ConfigError(
+                "--statistic oh needs deterministic decision rules and a sigma learner: use it "
+                f"with --learner sigma or sigma-delta and --exploration "
+                f"{', '.join(DETERMINISTIC_EXPLORATIONS)}"
+            )
+        if self.learning_starts < self.batch_size:
+            raise ConfigError("--learning-starts must be at least --batch-size")
+        if self.learning_starts > self.buffer_size:
+            raise ConfigError("--learning-starts cannot exceed --buffer-size (memory capacity)")
+        for name, what in (("hidden_sizes", "size"), ("force_policy", "action")):
+            values = getattr(self, name)
+            if values is not None and len(values) != self.horizon:
+                raise ConfigError(
+                    f"{flag(name)} needs one {what} per timestep ({self.horizon} for --horizon "
+                    f"{self.horizon}), got {len(values)}"
+                )
+        return self
+
+    def hidden_size(self, t: int) -> int:
+        """Hidden layer size of the timestep-t network (0 means a linear network)."""
+        if self.hidden_sizes is not None:
+            return int(self.hidden_sizes[t])
+        if self.net == "small":
+            return 0
+        return LARGE_HIDDEN[min(t, len(LARGE_HIDDEN) - 1)]
+
+    @property
+    def uses_sigma(self) -> bool:
+        return self.learner in ("sigma", "sigma-delta")
+
+    @property
+    def uses_rules(self) -> bool:
+        return self.learner == "sigma-delta"
+
+    def run_name(self) -> str:
+        if self.name:
+            return self.name
+        problem = Path(self.problem).stem
+        return (
+            f"{problem}-h{self.horizon}-{self.learner}-{self.exploration}-{self.net}-s{self.seed}"
+        )
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> RunConfig:
+        unknown = sorted(set(data) - set(SETTINGS))
+        if unknown:
+            raise ConfigError(f"unknown setting(s) {', '.join(unknown)} in run config")
+        return cls(**data)
+
+    def save(self, path: Path) -> None:
+        path.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: Path) -> RunConfig:
+        return cls.from_dict(json.loads(path.read_text()))
+
+
+#: Every setting's schema, by field name, in the order of the fields.
+SETTINGS: dict[str, Setting] = {
+    f.name: f.metadata["setting"] for f in dataclasses.fields(RunConfig)
+}
+DEFAULTS = RunConfig()
+#: The settings that make up a run's cost and learning dynamics.
+BUDGET_KEYS = tuple(name for name, s in SETTINGS.items() if s.budget)
+#: The settings a sweep sets itself for every run.
+MANAGED_KEYS = tuple(name for name, s in SETTINGS.items() if s.managed)
+
+
+def flag(name: str) -> str:
+    """The ``train.py`` flag of a setting: ``--learning-rate`` for ``learning_rate``."""
+    if SETTINGS[name].kind == "switch" and getattr(DEFAULTS, name):
+        return "--no-" + name.replace("_", "-")
+    return "--" + name.replace("_", "-")
+
+
+def field_name(key: str) -> str | None:
+    """The setting a key names: any spelling of its flag (``learning-rate``, ``learning_rate``,
+    ``--learning-rate``, an alias such as ``memory-size``), or ``None``."""
+    key = key.strip().lstrip("-").replace("-", "_")
+    if key in SETTINGS:
+        return key
+    for name, s in SETTINGS.items():
+        if key in (a.lstrip("-").replace("-", "_") for a in s.aliases):
+            return name
+    return None
+
+
+def is_thesis_budget(config: RunConfig) -> bool:
+    """Whether every budget setting has the thesis's value (SPEC section 3)."""
+    return all(getattr(config, key) == getattr(DEFAULTS, key) for key in BUDGET_KEYS)
+
+
+# --- values -----------------------------------------------------------------------------------
+
+
+def parse_text(name: str, text: str) -> Any:
+    """A setting's value from command-line text (``"0.01"``, ``"0,10,100"``, ``"none"``).
+
+    :raises ConfigError: text that is not of the setting's kind.
+    """
+    s = SETTINGS[name]
+    text = text.strip()
+    if s.optional and text.lower() in ("none", "null"):
+        return None
+    try:
+        if s.kind == "int":
+            return int(text)
+        if s.kind == "float":
+            return float(text)
+        if s.kind == "ints":
+            return [int(x) for x in text.split(",")]
+        if s.kind == "names":
+            return [x.strip() for x in text.split(",") if x.strip()]
+        if s.kind == "switch":
+            lowered = text.lower()
+            if lowered not in ("true", "false"):
+                raise ValueError(text)
+            return lowered == "true"
+    except ValueError:
+        raise ConfigError(f"{flag(name)} expects {_kind_text(s)}, got {text!r}") from None
+    return text
+
+
+def coerce(name: str, value: Any) -> Any:
+    """A setting's value from an experiment file or ``--set`` (text is parsed), checked.
+
+    :raises ConfigError: a value of the wrong kind or out of range.
+    """
+    s = SETTINGS[name]
+    if isinstance(value, str) and s.kind != "str":
+        value = parse_text(name, value)
+    elif s.kind == "float" and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    _check(name, value)
+    return value
+
+
+def _kind_text(s: Setting) -> str:
+    return {
+        "int": "an integer",
+        "float": "a number",
+        "str": "a text",
+        "ints": "comma-separated integers",
+        "names": "comma-separated names",
+        "switch": "true or false",
+    }[s.kind] + (" or none" if s.optional else "")
+
+
+def _check(name: str, value: Any) -> None:
+    s = SETTINGS[name]
+    if value is None and s.optional:
+        return
+    items = value if s.kind in ("ints", "names") and isinstance(value, list) else [value]
+    item_type = {"int": int, "ints": int, "float": (int, float), "str": str, "names": str}
+    if s.kind == "switch":
+        ok = isinstance(value, bool)
+    elif s.kind in ("ints", "names") and not isinstance(value, list):
+        ok = False
+    else:
+        ok = all(isinstance(v, item_type[s.kind]) and not isinstance(v, bool) for v in items) and (
+            s.kind not in ("ints", "names") or len(items) > 0
+        )
+    if not ok:
+        raise ConfigError(f"{flag(name)} expects {_kind_text(s)}, got {value!r}")
+    if s.choices is not None and value not in s.choices:
+        raise ConfigError(f"{flag(name)} {value!r} is not one of {', '.join(s.choices)}")
+    if s.kind in ("int", "float", "ints"):
+        for v in items:
+            if not math.isfinite(v):
+                raise ConfigError(f"{flag(name)} must be a finite number, got {v}")
+            if (
+                (s.minimum is not None and v < s.minimum)
+                or (s.maximum is not None and v > s.maximum)
+                or (s.above is not None and v <= s.above)
+            ):
+                raise ConfigError(f"{flag(name)} must be {_range_text(s)}, got {v}")
+
+
+def _range_text(s: Setting) -> str:
+    low = None
+    if s.above is not None:
+        low = f"greater than {s.above:g}"
+    elif s.minimum is not None:
+        low = f"at least {s.minimum:g}"
+    if low and s.maximum is not None:
+        return f"{low} and at most {s.maximum:g}"
+    return low or f"at most {s.maximum:g}"
+
+
+def value_text(name: str, value: Any) -> str:
+    """A value as ``train.py`` reads it: a list becomes comma-separated text."""
+    if value is None:
+        return "none"
+    if isinstance(value, list):
+        return ",".join(str(item) for item in value)
+    return str(value)
+
+
+# --- the command line -------------------------------------------------------------------------
+
+
+def _argparse_type(name: str):
+    def parse(text: str) -> Any:
+        try:
+            return parse_text(name, text)
+        except ConfigError as error:
+            message = str(error)
+            raise argparse.ArgumentTypeError(message[message.index("expects") :]) from None
+
+    parse.__name__ = SETTINGS[name].kind  # argparse names the type in some messages
+    return parse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """One flag per :class:`RunConfig` field, with its help and default."""
+    for name, s in SETTINGS.items():
+        default = getattr(DEFAULTS, name)
+        if s.kind == "switch":
+            action = "store_false" if default else "store_true"
+            parser.add_argument(flag(name), dest=name, action=action, help=f"no {s.help}"
+                                if default else s.help)  # fmt: skip
+            continue
+        shown = "" if default is None else f" ({value_text(name, default)})"
+        parser.add_argument(
+            flag(name),
+            *s.aliases,
+            dest=name,
+            type=_argparse_type(name),
+            default=default,
+            metavar=name.upper() if s.choices is None else "{" + ",".join(s.choices) + "}",
+            help=s.help + shown,
+        )
+
+
+def from_namespace(args: argparse.Namespace) -> RunConfig:
+    """The run config of parsed ``train.py`` flags, validated."""
+    return RunConfig(**{name: getattr(args, name) for name in SETTINGS}).validate()
+
+
+def to_arguments(settings: dict[str, Any]) -> list[str]:
+    """``train.py`` flags for settings (by field name), in the fields' order; a switch appears
+    only when it differs from its default."""
+    arguments: list[str] = []
+    for name in SETTINGS:
+        if name not in settings:
+            continue
+        value = settings[name]
+        if SETTINGS[name].kind == "switch":
+            if value != getattr(DEFAULTS, name):
+                arguments.append(flag(name))
+            continue
+        arguments += [flag(name), value_text(name, value)]
+    return arguments

@@ -1,0 +1,163 @@
+"""The learners of a run: one Gymnasium view and one :class:`NextStepDQN` per (agent, timestep),
+each bootstrapping from the same agent's learner of the next timestep; built new for training
+(:func:`build_learners`) or loaded from a finished run folder (:func:`load_run`)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch as th
+
+from wrappers.views import AgentTimestepView
+
+from ..core.inputs import InputLayout
+from ..core.problem import DecPOMDP
+from ..core.problems import load_problem
+from ..errors import RunError
+from .config import RunConfig
+from .dqn import NextStepDQN, link_successors
+from .planning import greedy_policy
+from .replay import EpisodeMemory
+from .runs import RunFolder
+
+
+def build_views(problem: DecPOMDP, config: RunConfig) -> list[list[AgentTimestepView]]:
+    """The view of every (agent, timestep): ``views[i][t]``."""
+    return [
+        [
+            AgentTimestepView(
+                problem,
+                config.horizon,
+                i,
+                t,
+                config.uses_sigma,
+                config.uses_rules,
+                config.statistic,
+            )  # fmt: skip
+            for t in range(config.horizon)
+        ]
+        for i in range(problem.n_agents)
+    ]
+
+
+def layouts_of(views: Sequence[Sequence[AgentTimestepView]]) -> list[list[InputLayout]]:
+    """The input layouts of the views, ``layouts[i][t]``."""
+    return [[view.layout for view in chain] for chain in views]
+
+
+def new_memory(problem: DecPOMDP, config: RunConfig, layouts) -> EpisodeMemory:
+    """The run's episode memory, storing sigma and the earlier agents' rules when the learners
+    see them."""
+    n, h = problem.n_agents, config.horizon
+    sigma_sizes = [layout.sigma_size for layout in layouts[0]] if config.uses_sigma else None
+    rule_sizes = [layout.rule_size for layout in layouts[n - 1]] if config.uses_rules else None
+    return EpisodeMemory(config.buffer_size, n, h, sigma_sizes, rule_sizes)
+
+
+def build_learners(
+    views: Sequence[Sequence[AgentTimestepView]], config: RunConfig, memory: EpisodeMemory
+) -> list[list[NextStepDQN]]:
+    """One learner per (agent, timestep), ``learners[i][t]``, reading ``memory``, linked to its
+    successor.
+
+    Seeds: the networks of (i, t) from ``seed * 1000 + i * h + t``, its minibatch sampling from
+    ``seed * 7919 + i * h + t``.
+    """
+    h = config.horizon
+    learners = []
+    for i, chain in enumerate(views):
+        row = []
+        for t, view in enumerate(chain):
+            hidden = config.hidden_size(t)
+            row.append(
+                NextStepDQN(
+                    "MlpPolicy",
+                    view,
+                    loss=config.loss,
+                    learning_rate=config.learning_rate,
+                    batch_size=config.batch_size,
+                    gamma=config.gamma,
+                    max_grad_norm=math.inf
+                    if config.max_grad_norm is None
+                    else config.max_grad_norm,
+                    policy_kwargs={
+                        "net_arch": [hidden] if hidden > 0 else [],
+                        "optimizer_class": th.optim.RMSprop,
+                    },
+                    replay_buffer_kwargs={
+                        "memory": memory,
+                        "layout": view.layout,
+                        "next_layout": chain[t + 1].layout if t + 1 < h else None,
+                        "seed": config.seed * 7_919 + i * h + t,
+                    },
+                    seed=config.seed * 1_000 + i * h + t,
+                    device="cpu",
+                )  # fmt: skip
+            )
+        learners.append(row)
+    link_successors(learners)
+    return learners
+
+
+def load_learners(
+    folder: RunFolder, views: Sequence[Sequence[AgentTimestepView]]
+) -> list[list[NextStepDQN]]:
+    """Every ``models/agent{i}_t{t}.zip`` loaded with SB3's loader, successors linked.
+
+    :raises RunError: a model is missing, unreadable, or does not fit the views.
+    """
+    learners = []
+    for i, chain in enumerate(views):
+        row = []
+        for t, view in enumerate(chain):
+            path = folder.model(i, t)
+            if not path.is_file():
+                raise RunError(
+                    f"{path} is missing: the run has not finished (resume it with "
+                    f"train.py --resume {folder.path}) or its models folder is incomplete"
+                )
+            try:
+                row.append(NextStepDQN.load(path, env=view, device="cpu"))
+            except (ValueError, KeyError, RuntimeError) as error:
+                message = str(error).splitlines()[0] if str(error) else type(error).__name__
+                raise RunError(
+                    f"{path} cannot be loaded with the settings of {folder.config} "
+                    f"({message}); evaluate the run folder the model was trained in, "
+                    "unchanged"
+                ) from None
+        learners.append(row)
+    link_successors(learners)
+    return learners
+
+
+@dataclass
+class SavedRun:
+    """The learners of a finished run, loaded with SB3's loader and linked."""
+
+    config: RunConfig
+    problem: DecPOMDP
+    views: list[list[AgentTimestepView]]
+    learners: list[list[NextStepDQN]]
+
+    def greedy_policy(self) -> list[list[np.ndarray]]:
+        return greedy_policy(self.problem, layouts_of(self.views), self.learners)
+
+
+def load_run(run_dir: str | Path, check_size=None) -> SavedRun:
+    """Load the learners of a run folder.
+
+    :param check_size: called with the problem and config before anything large is built
+        (e.g. a memory check); it raises to refuse.
+    :raises RunError: the folder, its config or a model is missing or does not fit.
+    """
+    folder = RunFolder(Path(run_dir))
+    config = folder.read_config()
+    problem = load_problem(config.problem, config.discount)
+    if check_size is not None:
+        check_size(problem, config)
+    views = build_views(problem, config)
+    return SavedRun(config, problem, views, load_learners(folder, views))

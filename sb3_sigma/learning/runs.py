@@ -1,0 +1,166 @@
+"""Run folders: ``runs/<name>/``, and everything written into them.
+
+A run folder holds ``config.json`` (the settings), ``command.txt`` (the command line), ``tb/``
+(TensorBoard events), ``models/agent{i}_t{t}.zip`` (one standard SB3 zip per learner),
+``checkpoint.pt`` (when checkpoints are on), ``results.json`` (the final evaluation, or the
+``"diverged"`` status) and, for runs of a sweep, ``sweep_run.json``. :class:`RunFolder` is the
+one place that knows these names; files are replaced atomically, so a killed process never
+leaves half a file. Loading a run's learners is :func:`sb3_sigma.learning.learners.load_run`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..errors import ConfigError, RunError
+from .config import RunConfig
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename."""
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(text)
+    os.replace(partial, path)
+
+
+@dataclass(frozen=True)
+class RunFolder:
+    """The files of one run folder.
+
+    :param path: the folder.
+    """
+
+    path: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "path", Path(self.path))
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    @property
+    def config(self) -> Path:
+        return self.path / "config.json"
+
+    @property
+    def command(self) -> Path:
+        return self.path / "command.txt"
+
+    @property
+    def results(self) -> Path:
+        return self.path / "results.json"
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.path / "checkpoint.pt"
+
+    @property
+    def tensorboard(self) -> Path:
+        return self.path / "tb"
+
+    @property
+    def models(self) -> Path:
+        return self.path / "models"
+
+    @property
+    def sweep_record(self) -> Path:
+        """What a sweep records about the run (written by the sweep, read by reports)."""
+        return self.path / "sweep_run.json"
+
+    def model(self, agent: int, t: int) -> Path:
+        return self.models / f"agent{agent}_t{t}.zip"
+
+    # --- writing ------------------------------------------------------------------------------
+    def ensure_new(self) -> None:
+        """:raises RunError: the folder exists and is not empty (nothing in it is touched)."""
+        if self.path.exists() and any(self.path.iterdir()):
+            raise RunError(
+                f"run folder {self.path} already exists; continue it with --resume {self.path} "
+                "or pick another --name"
+            )
+
+    def create(self, config: RunConfig, command: Sequence[str]) -> None:
+        """Make the folder and write its config and command line.
+
+        :raises RunError: the folder exists and is not empty (nothing in it is touched).
+        """
+        self.ensure_new()
+        self.path.mkdir(parents=True, exist_ok=True)
+        config.save(self.config)
+        self.command.write_text(shlex.join(command) + "\n")
+
+    def write_results(self, results: dict) -> None:
+        atomic_write_text(self.results, json.dumps(results, indent=2) + "\n")
+
+    def save_models(self, learners: Sequence[Sequence]) -> None:
+        """One standard SB3 zip per (agent, timestep), each replaced atomically."""
+        self.models.mkdir(parents=True, exist_ok=True)
+        for i, chain in enumerate(learners):
+            for t, learner in enumerate(chain):
+                final = self.model(i, t)
+                partial = final.with_name(final.stem + ".partial.zip")
+                learner.save(partial)
+                os.replace(partial, final)
+
+    def save_checkpoint(self, state: dict) -> None:
+        """Write the state of a run (:meth:`~sb3_sigma.learning.trainer.Trainer.state_dict`)
+        durably: a temporary file, fsync, then a rename."""
+        import torch as th  # the checkpoint is torch's format; naming the files needs no torch
+
+        partial = self.checkpoint.with_name(self.checkpoint.name + ".partial")
+        with open(partial, "wb") as handle:
+            th.save(state, handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(partial, self.checkpoint)
+
+    # --- reading ------------------------------------------------------------------------------
+    def read_config(self) -> RunConfig:
+        """The run's config.
+
+        :raises RunError: no such folder, or no readable ``config.json`` in it.
+        """
+        if not self.path.is_dir():
+            raise RunError(
+                f"no run folder {self.path}; give the folder train.py wrote (runs/<name>)"
+            )
+        try:
+            return RunConfig.load(self.config).validate()
+        except FileNotFoundError:
+            raise RunError(
+                f"{self.path} has no {self.config.name}; it is not a train.py run folder"
+            ) from None
+        except (json.JSONDecodeError, TypeError, ConfigError) as error:
+            raise RunError(f"{self.config} is not a valid run config ({error})") from None
+
+    def read_results(self) -> dict | None:
+        """``results.json``, or ``None`` when the run has not ended."""
+        try:
+            return json.loads(self.results.read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            return None
+
+    def load_checkpoint(self) -> dict:
+        """The state saved by :meth:`save_checkpoint`.
+
+        :raises RunError: no checkpoint, or one that cannot be read.
+        """
+        if not self.checkpoint.is_file():
+            raise RunError(
+                f"{self.path} has no {self.checkpoint.name} to resume from; checkpoints are "
+                "written with --checkpoint-interval N"
+            )
+        import torch as th
+
+        try:
+            return th.load(self.checkpoint, weights_only=False)
+        except Exception as error:  # a truncated or foreign file
+            raise RunError(
+                f"checkpoint {self.checkpoint} cannot be read ({error}); start a new run"
+            ) from None
