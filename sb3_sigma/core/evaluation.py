@@ -8,10 +8,10 @@ from collections.abc import Sequence
 import numpy as np
 
 from ..errors import EnumerationTooLarge
-from .policy import evaluate, is_equilibrium
+from .policy import evaluate, evaluate_batch, is_equilibrium, is_equilibrium_batch
 from .problem import DecPOMDP
 from .problems import DECTIGER_OPTIMUM
-from .simulate import simulate_returns
+from .simulate import simulate_returns, simulate_returns_batch
 from .solve import solve
 
 #: A policy is called optimal when its exact value is within this of the optimum (the published
@@ -43,10 +43,43 @@ def evaluate_policy(
     """Simulated mean over ``episodes``, exact value, optimal (``None``: unknown), equilibrium."""
     exact = evaluate(problem, policy)
     returns = simulate_returns(problem, policy, episodes, rng)
+    return _evaluation(returns, exact, optimum, is_equilibrium(problem, policy))
+
+
+def evaluate_policies_batch(
+    problem: DecPOMDP,
+    policies: Sequence[Sequence[np.ndarray]],
+    episodes: int,
+    optimum: float | None,
+    rngs: Sequence[np.random.Generator],
+) -> list[dict]:
+    """:func:`evaluate_policy` of K seeds' policies at once, seed k's episodes drawn from
+    ``rngs[k]`` exactly as :func:`evaluate_policy` would draw them (so its simulated mean and std
+    are bitwise the same); the exact values and equilibrium checks are batched over the seeds
+    (:func:`~sb3_sigma.core.policy.evaluate_batch`, equal to float64 rounding).
+
+    :param problem: the Dec-POMDP.
+    :param policies: the K joint policies stacked over seeds, ``[t][i]`` of shape
+        ``[K, n_aoh_t^i, A^i]`` (:func:`~sb3_sigma.core.policy.stack_joint_policies`).
+    :param episodes: simulated episodes per seed.
+    :param optimum: the optimal value, or ``None`` when unknown.
+    :param rngs: K generators, one per seed.
+    :return: per seed the dict of :func:`evaluate_policy`.
+    """
+    exact = evaluate_batch(problem, policies)
+    returns = simulate_returns_batch(problem, policies, episodes, rngs)
+    equilibrium = is_equilibrium_batch(problem, policies)
+    return [_evaluation(returns[k], exact[k], optimum, equilibrium[k]) for k in range(len(rngs))]
+
+
+def _evaluation(
+    returns: np.ndarray, exact: float, optimum: float | None, equilibrium: bool
+) -> dict:
+    """The numbers of one evaluation (see :func:`evaluate_policy`)."""
     return {
         "mean_reward": float(returns.mean()),
         "std_reward": float(returns.std()),
         "exact_value": float(exact),
         "optimal": None if optimum is None else bool(exact >= optimum - OPTIMAL_TOLERANCE),
-        "equilibrium": bool(is_equilibrium(problem, policy)),
+        "equilibrium": bool(equilibrium),
     }

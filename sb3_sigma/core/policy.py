@@ -3,10 +3,17 @@
 A joint policy is a list over t = 0..h-1 of joint decision rules; a joint decision rule is a
 sequence over agents of stochastic rules ``[n_aoh_t^i, A^i]`` (see :mod:`sb3_sigma.core.statistic`).
 A deterministic OH policy of one agent is a list over t of int arrays ``[n_oh_t]`` of actions.
+
+The ``*_batch`` functions take K joint policies stacked over seeds (:func:`stack_joint_policies`:
+``[t][i]`` is ``[K, n_aoh_t^i, A^i]``) and give, per seed, what the single-seed function gives for
+that seed's policy; their exact values agree to float64 rounding (batched matmuls sum in another
+order than the single-seed einsums). K = 1 runs the single-seed function itself: the lone seed's
+very numbers.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from string import ascii_letters
@@ -15,7 +22,7 @@ import numpy as np
 
 from .histories import aoh_to_oh, n_aoh, oh_policy_aohs
 from .problem import DecPOMDP
-from .statistic import initial_sigma, update_sigma
+from .statistic import initial_sigma, update_sigma, update_sigma_batch
 
 #: Actions whose values are within this of the best count as tied; the lowest index wins.
 TIE_TOLERANCE = 1e-12
@@ -58,6 +65,23 @@ def expected_reward(problem: DecPOMDP, sigma: np.ndarray, joint_rule: JointRule)
     return float(np.einsum(",".join(terms) + "->", *operands, optimize="greedy"))
 
 
+def expected_reward_batch(
+    problem: DecPOMDP, sigmas: np.ndarray, joint_rules: JointRule
+) -> np.ndarray:
+    """:func:`expected_reward` of K seeds at once (Eq. 3.3.3), by matmuls batched over the seeds.
+
+    :param sigmas: ``[K, S, n_joint_aoh_t]``.
+    :param joint_rules: per agent ``[K, n_aoh_t^i, A^i]``.
+    :return: float64 ``[K]``.
+    """
+    if any(rules.shape[0] != sigmas.shape[0] for rules in joint_rules):
+        raise ValueError(
+            f"rules of shapes {[rules.shape for rules in joint_rules]} for sigmas of shape "
+            f"{sigmas.shape}: every rule needs one row block per seed"
+        )
+    return _reward_seeds(problem, sigmas, joint_rules)
+
+
 def evaluate(problem: DecPOMDP, joint_policy: JointPolicy) -> float:
     """Exact expected return ``sum_t gamma^t R(sigma_t, delta_t)`` of a joint policy."""
     sigma = initial_sigma(problem)
@@ -67,6 +91,38 @@ def evaluate(problem: DecPOMDP, joint_policy: JointPolicy) -> float:
         if t + 1 < len(joint_policy):
             sigma = update_sigma(problem, sigma, joint_rule)
     return value
+
+
+def evaluate_batch(problem: DecPOMDP, joint_policies: JointPolicy) -> np.ndarray:
+    """:func:`evaluate` of K joint policies at once: ``sum_t gamma^t R(sigma_t, delta_t)`` per
+    seed (Eq. 3.3.3), sigma rolled forward for all seeds by
+    :func:`~sb3_sigma.core.statistic.update_sigma_batch` (Eq. 3.1.15).
+
+    :param joint_policies: a list over t of per-agent rules stacked over seeds,
+        ``[K, n_aoh_t^i, A^i]`` (see :func:`stack_joint_policies`).
+    :return: float64 ``[K]``, each seed's exact value.
+    """
+    lone = _lone_policy(joint_policies)
+    if lone is not None:
+        return np.array([evaluate(problem, lone)])
+    sigmas = _initial_sigmas(problem, joint_policies)
+    values = np.zeros(sigmas.shape[0])
+    for t, joint_rules in enumerate(joint_policies):
+        values += problem.discount**t * expected_reward_batch(problem, sigmas, joint_rules)
+        if t + 1 < len(joint_policies):
+            sigmas = update_sigma_batch(problem, sigmas, joint_rules)
+    return values
+
+
+def stack_joint_policies(joint_policies: Sequence[JointPolicy]) -> list[list[np.ndarray]]:
+    """K joint policies of one horizon as one stacked over seeds: ``[t][i]`` is
+    ``np.stack([policy[t][i] for policy in joint_policies])``, ``[K, n_aoh_t^i, A^i]``."""
+    if not joint_policies:
+        raise ValueError("stack_joint_policies needs at least one joint policy")
+    return [
+        [np.stack(rules) for rules in zip(*joint_rules, strict=True)]
+        for joint_rules in zip(*joint_policies, strict=True)
+    ]
 
 
 def best_response(problem: DecPOMDP, joint_policy: JointPolicy, agent: int) -> BestResponse:
@@ -79,22 +135,53 @@ def best_response(problem: DecPOMDP, joint_policy: JointPolicy, agent: int) -> B
     ``r_t(theta^i, a) = sum_{s, theta^-i} W_t sum_{a^-i} R(s, a, a^-i) delta^-i(a^-i | theta^-i)``
     and ``V_t = max_a Q_t``; the value is ``V_0(empty)``. Ties go to the lowest action.
     """
+    values, rules = _backward_induction(problem, joint_policy, agent, batched=False)
+    return BestResponse(value=float(values[0]), rules=rules)
+
+
+def best_response_batch(
+    problem: DecPOMDP, joint_policies: JointPolicy, agent: int
+) -> list[BestResponse]:
+    """:func:`best_response` of ``agent`` for K seeds at once (the same backward induction, every
+    array with a leading seed axis).
+
+    :param joint_policies: stacked over seeds (see :func:`evaluate_batch`).
+    :return: per seed its :class:`BestResponse`.
+    """
+    values, rules = _backward_induction(problem, joint_policies, agent, batched=True)
+    return [
+        BestResponse(value=float(values[k, 0]), rules=[actions[k] for actions in rules])
+        for k in range(values.shape[0])
+    ]
+
+
+def _backward_induction(
+    problem: DecPOMDP, joint_policy: JointPolicy, agent: int, batched: bool
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The backward pass of :func:`best_response`: ``V_0`` (``[1]``, or ``[K, 1]`` when
+    ``batched``) and per t the best action after each AOH (``[n_aoh_t]`` or ``[K, n_aoh_t]``)."""
     if not joint_policy:
         raise ValueError("best_response needs a joint policy of at least one step")
-    weights = _own_policy_free_weights(problem, joint_policy, agent)
+    lone = _lone_policy(joint_policy) if batched else None
+    if lone is not None:
+        values, rules = _backward_induction(problem, lone, agent, batched=False)
+        return values[None], [actions[None] for actions in rules]
+    weights = _own_policy_free_weights(problem, joint_policy, agent, batched)
     A, O = problem.n_actions[agent], problem.n_observations[agent]
     horizon = len(joint_policy)
     rules: list[np.ndarray] = [np.empty(0, dtype=np.int64)] * horizon
     future = None
     for t in range(horizon - 1, -1, -1):
-        q_values = _immediate_reward_of_own_actions(problem, weights[t], joint_policy[t], agent)
+        q_values = _immediate_reward_of_own_actions(
+            problem, weights[t], joint_policy[t], agent, batched
+        )
         if future is not None:
             q_values += problem.discount * future
         rules[t] = argmax_lowest(q_values)
-        values = q_values[np.arange(len(q_values)), rules[t]]
+        values = np.take_along_axis(q_values, rules[t][..., None], axis=-1)[..., 0]
         if t > 0:
-            future = values.reshape(-1, A, O).sum(axis=2)
-    return BestResponse(value=float(values[0]), rules=rules)
+            future = values.reshape(values.shape[:-1] + (-1, A, O)).sum(axis=-1)
+    return values, rules
 
 
 def deviation_gains(problem: DecPOMDP, joint_policy: JointPolicy) -> list[float]:
@@ -109,6 +196,34 @@ def deviation_gains(problem: DecPOMDP, joint_policy: JointPolicy) -> list[float]
 def is_equilibrium(problem: DecPOMDP, joint_policy: JointPolicy, tol: float = 1e-9) -> bool:
     """Whether no agent gains more than ``tol`` by deviating alone (a Nash equilibrium)."""
     return max(deviation_gains(problem, joint_policy)) <= tol
+
+
+def deviation_gains_batch(problem: DecPOMDP, joint_policies: JointPolicy) -> np.ndarray:
+    """:func:`deviation_gains` of K seeds at once: float64 ``[K, n_agents]``, per seed and agent
+    the best-response value minus the joint policy's value.
+
+    :param joint_policies: stacked over seeds (see :func:`evaluate_batch`).
+    """
+    lone = _lone_policy(joint_policies)
+    if lone is not None:
+        return np.array([deviation_gains(problem, lone)])
+    values = evaluate_batch(problem, joint_policies)
+    best = [
+        _backward_induction(problem, joint_policies, agent, batched=True)[0][:, 0]
+        for agent in range(problem.n_agents)
+    ]
+    return np.stack(best, axis=1) - values[:, None]
+
+
+def is_equilibrium_batch(
+    problem: DecPOMDP, joint_policies: JointPolicy, tol: float = 1e-9
+) -> np.ndarray:
+    """:func:`is_equilibrium` of K seeds at once: bool ``[K]``.
+
+    :param joint_policies: stacked over seeds (see :func:`evaluate_batch`).
+    :param tol: the largest gain of a lone deviation that still counts as none.
+    """
+    return deviation_gains_batch(problem, joint_policies).max(axis=1) <= tol
 
 
 def oh_policy_to_joint_policy(
@@ -182,21 +297,28 @@ def argmax_lowest(values: np.ndarray, tol: float = TIE_TOLERANCE) -> np.ndarray:
 
 
 def _own_policy_free_weights(
-    problem: DecPOMDP, joint_policy: JointPolicy, agent: int
+    problem: DecPOMDP, joint_policy: JointPolicy, agent: int, batched: bool = False
 ) -> list[np.ndarray]:
-    """``W_0..W_{h-1}``: sigma with ``agent``'s rules replaced by all ones."""
-    weights = [initial_sigma(problem)]
+    """``W_0..W_{h-1}``: sigma with ``agent``'s rules replaced by all ones (with a leading seed
+    axis when ``batched``)."""
+    if batched:
+        weights, update = [_initial_sigmas(problem, joint_policy)], update_sigma_batch
+    else:
+        weights, update = [initial_sigma(problem)], update_sigma
     for joint_rule in joint_policy[:-1]:
         joint_rule = list(joint_rule)
         joint_rule[agent] = np.ones_like(joint_rule[agent], dtype=np.float64)
-        weights.append(update_sigma(problem, weights[-1], joint_rule))
+        weights.append(update(problem, weights[-1], joint_rule))
     return weights
 
 
 def _immediate_reward_of_own_actions(
-    problem: DecPOMDP, weight: np.ndarray, joint_rule: JointRule, agent: int
+    problem: DecPOMDP, weight: np.ndarray, joint_rule: JointRule, agent: int, batched: bool = False
 ) -> np.ndarray:
-    """``r_t(theta^i, a^i)``, float64 ``[n_aoh_t^i, A^i]`` (see :func:`best_response`)."""
+    """``r_t(theta^i, a^i)``, float64 ``[n_aoh_t^i, A^i]`` (``[K, n_aoh_t^i, A^i]`` when
+    ``batched``; see :func:`best_response`)."""
+    if batched:
+        return _reward_seeds(problem, weight, joint_rule, agent)
     n = problem.n_agents
     s, histories, actions = _subscripts(n)
     operands = [weight.reshape((problem.n_states,) + _counts(joint_rule))]
@@ -209,6 +331,56 @@ def _immediate_reward_of_own_actions(
     terms.append(s + "".join(actions))
     output = histories[agent] + actions[agent]
     return np.einsum(",".join(terms) + "->" + output, *operands, optimize="greedy")
+
+
+def _reward_seeds(
+    problem: DecPOMDP, weights: np.ndarray, joint_rules: JointRule, agent: int | None = None
+) -> np.ndarray:
+    """The sums of :func:`expected_reward` (``agent=None``; float64 ``[K]``) and of
+    :func:`_immediate_reward_of_own_actions` (``[K, n_aoh_t^agent, A^agent]``) for K seeds.
+
+    Matmuls batched over the seeds (numpy's einsum contracts operands that share a seed index in
+    its own loops, not in BLAS): each agent's history axis but ``agent``'s is contracted with its
+    rule in turn,
+    ``w[k, p, a, q] = sum_h delta_k^j(a | h) w[k, p, h, q]``, then the state and the actions with
+    ``R``.
+
+    :param weights: ``[K, S, n_joint_aoh_t]``, sigma_t (or :func:`best_response`'s ``W_t``).
+    :param joint_rules: per agent ``[K, n_aoh_t^i, A^i]``.
+    """
+    K, S = weights.shape[0], problem.n_states
+    sizes = [rules.shape[1] for rules in joint_rules]  # an agent's histories, then its actions
+    w = weights
+    for j, rules in enumerate(joint_rules):
+        if j != agent:
+            before, after = S * math.prod(sizes[:j]), math.prod(sizes[j + 1 :])
+            w = np.matmul(rules.transpose(0, 2, 1)[:, None], w.reshape(K, before, sizes[j], after))
+            sizes[j] = rules.shape[2]
+    # w[k, s, x_0, ..., x_{n-1}]: x_j is a_j, but theta^agent for ``agent``
+    if agent is None:
+        return w.reshape(K, -1) @ problem.R.reshape(-1)
+    A = problem.n_actions[agent]
+    before, after = S * math.prod(sizes[:agent]), math.prod(sizes[agent + 1 :])
+    # out[k, h, a] = sum_{p, q} w[k, p, h, q] R[p, a, q], with p = (s, a_<agent), q = a_>agent
+    w = w.reshape(K, before, sizes[agent], after).transpose(0, 2, 1, 3)
+    rewards = problem.R.reshape(before, A, after).transpose(0, 2, 1).reshape(before * after, A)
+    return w.reshape(K, sizes[agent], before * after) @ rewards
+
+
+def _lone_policy(joint_policies: JointPolicy) -> list[list[np.ndarray]] | None:
+    """The one seed's joint policy (no seed axis) of stacked policies of K = 1 seed, else
+    ``None``."""
+    if not joint_policies or np.shape(joint_policies[0][0])[0] != 1:
+        return None
+    return [[rules[0] for rules in joint_rules] for joint_rules in joint_policies]
+
+
+def _initial_sigmas(problem: DecPOMDP, joint_policies: JointPolicy) -> np.ndarray:
+    """sigma_0 for each of the K seeds of stacked policies, ``[K, S, 1]``."""
+    if not joint_policies:
+        raise ValueError("a batch of joint policies needs at least one step")
+    n_seeds = np.shape(joint_policies[0][0])[0]
+    return np.repeat(initial_sigma(problem)[None], n_seeds, axis=0)
 
 
 def _counts(joint_rule: JointRule) -> tuple[int, ...]:

@@ -1,6 +1,11 @@
 """Sampling: one draw per row of a batch of distributions, and many episodes of a joint policy
 at once (the simulated means of an evaluation), with numpy only.
 
+The ``*_batch`` forms do the same for K independent seeds in lockstep, each seed drawing from its
+own ``Generator``: seed k's draws use its generator alone, the same uniforms in the same order as
+the single-seed function given that generator, so a seed's numbers do not depend on which seeds
+share its batch.
+
 The model is that of SPEC section 1: the hidden state starts from ``b0``; at each step the joint
 action is executed, ``s' ~ T[s, ja, :]``, ``jo ~ O[ja, s', :]``, and the team reward is
 ``R[s, ja]``.
@@ -8,6 +13,7 @@ action is executed, ``s' ~ T[s, ja, :]``, ``jo ~ O[ja, s', :]``, and the team re
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -27,8 +33,49 @@ def sample_rows(probabilities: np.ndarray, rng: np.random.Generator) -> np.ndarr
     :return: int64 ``[N]`` indices in ``0..K-1``.
     """
     cdf = np.cumsum(probabilities, axis=1)
-    threshold = rng.random(len(cdf)) * cdf[:, -1]
-    return (cdf <= threshold[:, None]).sum(axis=1).astype(np.int64)
+    return _inverse_cdf(cdf, rng.random(len(cdf)))
+
+
+def sample_rows_batch(probabilities: np.ndarray, rngs: Sequence[np.random.Generator]) -> np.ndarray:
+    """:func:`sample_rows` for K seeds at once, each drawing from its own generator: seed k's
+    indices are bitwise ``sample_rows(probabilities[k], rngs[k])`` (for ``[K, M]`` input, the
+    one index of ``sample_rows(probabilities[k][None], rngs[k])``), and seed k's uniforms come
+    from ``rngs[k]`` alone, in row order. Only the draws loop over the generators.
+
+    :param probabilities: ``[K, N, M]`` (N rows per seed) or ``[K, M]`` (one row per seed),
+        non-negative rows.
+    :param rngs: K generators, one per seed.
+    :raises ValueError: the shapes do not fit.
+    :return: int64 ``[K, N]`` (or ``[K]``) indices in ``0..M-1``.
+    """
+    probabilities = np.asarray(probabilities)
+    if probabilities.ndim not in (2, 3) or probabilities.shape[0] != len(rngs):
+        raise ValueError(
+            f"probabilities of shape {probabilities.shape} for {len(rngs)} generators: expected "
+            f"[{len(rngs)}, N, M] or [{len(rngs)}, M]"
+        )
+    cdf = np.cumsum(probabilities, axis=-1)
+    return _inverse_cdf(cdf, _uniforms(rngs, probabilities.shape[1:-1]))
+
+
+def _uniforms(rngs: Sequence[np.random.Generator], shape: tuple[int, ...]) -> np.ndarray:
+    """``[K, *shape]`` uniforms, row k drawn from ``rngs[k]`` as ``rngs[k].random(shape)`` would."""
+    if len(rngs) == 1:  # the same doubles, in the same order, as ``random(shape)``
+        return rngs[0].random((1,) + shape)
+    if math.prod(shape) == 1:  # one draw per seed: a scalar draw is ``random(1)[0]``'s double
+        scalars = np.fromiter((rng.random() for rng in rngs), dtype=np.float64, count=len(rngs))
+        return scalars.reshape((len(rngs),) + shape)
+    uniforms = np.empty((len(rngs),) + shape)
+    for k, rng in enumerate(rngs):
+        rng.random(out=uniforms[k])
+    return uniforms
+
+
+def _inverse_cdf(cdf: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
+    """Per row of ``cdf`` (last axis) the first index whose cumulative mass exceeds the row's
+    uniform times its total."""
+    threshold = uniforms * cdf[..., -1]
+    return (cdf <= threshold[..., None]).sum(axis=-1, dtype=np.int64)
 
 
 def simulate_returns(
@@ -55,35 +102,99 @@ def simulate_returns(
     :raises ValueError: when a rule's shape does not fit the problem and timestep.
     :return: float64 ``[n_episodes]``, the return of each episode.
     """
-    rng = np.random.default_rng(rng)
+    return _simulate_seeds(problem, joint_policy, n_episodes, [np.random.default_rng(rng)], ())
+
+
+def simulate_returns_batch(
+    problem: DecPOMDP,
+    joint_policies: Sequence[Sequence[np.ndarray]],
+    n_episodes: int,
+    rngs: Sequence[np.random.Generator],
+) -> np.ndarray:
+    """:func:`simulate_returns` for K seeds at once: row k is bitwise
+    ``simulate_returns(problem, seed k's policy, n_episodes, rngs[k])``, drawn from ``rngs[k]``
+    alone in the same order (the initial states, then per step the sampled actions agent by agent,
+    the next states and the joint observations).
+
+    :param problem: the Dec-POMDP.
+    :param joint_policies: a list over t of joint rules stacked over seeds; ``joint_policies[t][i]``
+        is float ``[K, n_aoh_t, A^i]`` (distributions) or int ``[K, n_aoh_t]`` (actions).
+    :param n_episodes: how many episodes to simulate per seed.
+    :param rngs: K generators, one per seed.
+    :raises ValueError: when a rule's shape does not fit the problem, timestep and K.
+    :return: float64 ``[K, n_episodes]``, the return of each seed's episodes.
+    """
+    if len(rngs) == 1:  # the lone seed's own function, without the batch's overhead
+        lone = [
+            [_checked_rule(joint_rule, i, t, problem, (1,))[0] for i in range(len(joint_rule))]
+            for t, joint_rule in enumerate(joint_policies)
+        ]
+        return _simulate_seeds(problem, lone, n_episodes, rngs, ())[None]
+    return _simulate_seeds(problem, joint_policies, n_episodes, rngs, (len(rngs),))
+
+
+def _simulate_seeds(
+    problem: DecPOMDP,
+    joint_policies: Sequence[Sequence[np.ndarray]],
+    n_episodes: int,
+    rngs: Sequence[np.random.Generator],
+    seed_shape: tuple[int, ...],
+) -> np.ndarray:
+    """The episodes of :func:`simulate_returns_batch`, every array ``[K, n_episodes]``; with
+    ``seed_shape = ()`` the rules have no seed axis and neither has any array (one seed,
+    :func:`simulate_returns`, drawing from ``rngs[0]``)."""
     n_actions, n_observations = problem.n_actions, problem.n_observations
-    states = sample_rows(np.broadcast_to(problem.b0, (n_episodes, problem.n_states)), rng)
-    aoh_indices = [np.zeros(n_episodes, dtype=np.int64) for _ in range(problem.n_agents)]
-    returns = np.zeros(n_episodes)
-    for t, joint_rule in enumerate(joint_policy):
+    shape = seed_shape + (n_episodes,)
+    states = _sample(np.broadcast_to(problem.b0, shape + (problem.n_states,)), rngs, seed_shape)
+    aoh_indices = [np.zeros(shape, dtype=np.int64) for _ in range(problem.n_agents)]
+    returns = np.zeros(shape)
+    for t, joint_rule in enumerate(joint_policies):
         actions = [
-            _sample_actions(_checked_rule(joint_rule, i, t, problem), aoh_indices[i], rng)
+            _sample_actions(
+                _checked_rule(joint_rule, i, t, problem, seed_shape), aoh_indices[i], rngs
+            )
             for i in range(problem.n_agents)
         ]
         joint_actions = np.ravel_multi_index(actions, n_actions)
         returns += problem.discount**t * problem.R[states, joint_actions]
-        states = sample_rows(problem.T[states, joint_actions], rng)
-        joint_observations = sample_rows(problem.O[joint_actions, states], rng)
+        states = _sample(problem.T[states, joint_actions], rngs, seed_shape)
+        joint_observations = _sample(problem.O[joint_actions, states], rngs, seed_shape)
         observations = np.unravel_index(joint_observations, n_observations)
         for i, (A, O) in enumerate(zip(n_actions, n_observations, strict=True)):
             aoh_indices[i] = extend_aoh(aoh_indices[i], actions[i], observations[i], A, O)
     return returns
 
 
-def _sample_actions(
-    rule: np.ndarray, aoh_indices: np.ndarray, rng: np.random.Generator
+def _sample(
+    probabilities: np.ndarray, rngs: Sequence[np.random.Generator], seed_shape: tuple[int, ...]
 ) -> np.ndarray:
-    if rule.ndim == 1:
-        return rule[aoh_indices].astype(np.int64)
-    return sample_rows(rule[aoh_indices], rng)
+    """:func:`sample_rows_batch` when there is a seed axis, else :func:`sample_rows`."""
+    if seed_shape:
+        return sample_rows_batch(probabilities, rngs)
+    return sample_rows(probabilities, rngs[0])
 
 
-def _checked_rule(joint_rule: Sequence[np.ndarray], agent: int, t: int, problem: DecPOMDP):
+def _sample_actions(
+    rule: np.ndarray, aoh_indices: np.ndarray, rngs: Sequence[np.random.Generator]
+) -> np.ndarray:
+    """The actions after the episodes' AOHs (``[n_episodes]``, or ``[K, n_episodes]`` with a
+    seed axis on ``rule`` and ``aoh_indices``) under the rule of each episode's seed."""
+    seed_shape = aoh_indices.shape[:-1]
+    seeds = (np.arange(seed_shape[0])[:, None],) if seed_shape else ()
+    rows = rule[seeds + (aoh_indices,)]
+    if rows.ndim == aoh_indices.ndim:
+        return rows.astype(np.int64)
+    return _sample(rows, rngs, seed_shape)
+
+
+def _checked_rule(
+    joint_rule: Sequence[np.ndarray],
+    agent: int,
+    t: int,
+    problem: DecPOMDP,
+    seed_shape: tuple[int, ...] = (),
+):
+    """The agent's rule as an array, its shape checked (with a leading ``seed_shape``)."""
     if len(joint_rule) != problem.n_agents:
         raise ValueError(
             f"joint rule at t={t} has {len(joint_rule)} agents' rules, expected {problem.n_agents}"
@@ -91,10 +202,11 @@ def _checked_rule(joint_rule: Sequence[np.ndarray], agent: int, t: int, problem:
     rule = np.asarray(joint_rule[agent])
     A, O = problem.n_actions[agent], problem.n_observations[agent]
     n_aoh = (A * O) ** t
-    expected = (n_aoh,) if rule.ndim == 1 else (n_aoh, A)
+    deterministic = rule.ndim == len(seed_shape) + 1
+    expected = seed_shape + ((n_aoh,) if deterministic else (n_aoh, A))
     if rule.shape != expected:
         raise ValueError(
             f"rule of agent {agent} at t={t} has shape {rule.shape}, expected {expected} "
-            f"(or [{n_aoh}] of actions)"
+            f"(or {list(seed_shape + (n_aoh,))} of actions)"
         )
     return rule
