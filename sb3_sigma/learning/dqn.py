@@ -6,12 +6,26 @@ target network (thesis Eq. 4.2.1, Alg. 4 line 28).
 
 ``Qhat^i_{t+1}`` is the target network of :attr:`NextStepDQN.successor`, the same agent's learner
 of step t+1. The successor is a link, not a saved parameter: :func:`link_successors` restores it
-after SB3's ``load``. Everything else (policy, optimizer state, saving as a standard SB3 zip) is
-SB3's own.
+after SB3's ``load``.
+
+**K seeds at once.** A learner holds the networks of K independent seeds (``seeds=[...]`` or
+``n_seeds=K``; one seed, SB3's ``seed``, by default) as stacked parameters in a
+:class:`~sb3_sigma.learning.seed_batch.SeedBatchedDQNPolicy`, the ``MlpPolicy`` architecture
+with a leading seed dimension. Every minibatch tensor is ``[K, B, ...]`` and one gradient step
+trains all K seeds, each exactly as if it were alone: its own initialisation, gradient, RMSprop
+state and gradient clipping. A lone run is K = 1 of the same code.
+
+**Files.** A lone learner saves as the standard SB3 zip of SB3's own ``MlpPolicy`` (what
+``stable_baselines3.DQN.load`` opens), and :meth:`NextStepDQN.load` reads such a zip back into
+a K = 1 learner with exactly those parameters and optimizer state. One seed of a batch is
+saved the same way with :meth:`NextStepDQN.save_seed` (:meth:`NextStepDQN.export_seed` gives it
+as an ordinary learner); ``save`` of a batch writes the whole batch, which only
+:meth:`NextStepDQN.load` reads.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -19,88 +33,207 @@ import torch as th
 import torch.nn.functional as F
 from stable_baselines3 import DQN
 from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.dqn.policies import DQNPolicy
 
 from .config import LOSSES
 from .replay import LearnerReplayBuffer
+from .seed_batch import (
+    SeedBatchedDQNPolicy,
+    SeedBatchedQNetwork,
+    seed_optimizer_state,
+    stacked_optimizer_state,
+)
 
 
 class NextStepDQN(DQN):
-    """The learner Q^i_t.
+    """The learner Q^i_t of K seeds (K = 1: a lone run).
 
-    :param policy: SB3 policy (``"MlpPolicy"``).
+    :param policy: ``"MlpPolicy"``: SB3's MLP architecture (``policy_kwargs["net_arch"]``),
+        held seed-batched (:class:`~sb3_sigma.learning.seed_batch.SeedBatchedDQNPolicy`, also
+        the alias ``"SeedBatchedMlpPolicy"``). The class ``DQNPolicy`` itself gives SB3's
+        unbatched module (what :meth:`export_seed` returns; K = 1).
     :param env: the (agent, t) view (gives the observation and action spaces).
     :param loss: ``"mse"`` (squared error, the thesis) or ``"huber"``.
+    :param n_seeds: K seeds at once, ``seed, seed + 1, ..., seed + K - 1`` (``seed`` is SB3's
+        ``seed`` argument; when it is ``None``, a base drawn from torch's global generator).
+    :param seeds: the K seeds themselves (instead of ``n_seeds``). Default: ``[seed]``, one seed
+        (drawn from torch's global generator when ``seed`` is ``None``).
+        Seed k's networks are initialised from ``seeds[k]`` alone, exactly as SB3's
+        ``MlpPolicy`` is by ``DQN(..., seed=seeds[k])`` (see
+        :mod:`~sb3_sigma.learning.seed_batch`).
     :param kwargs: passed to SB3's ``DQN``: the settings :meth:`train` uses (learning_rate,
         batch_size, gamma, max_grad_norm, policy_kwargs, seed, device) and
         ``replay_buffer_kwargs`` for :class:`~sb3_sigma.learning.replay.LearnerReplayBuffer`.
         The trainer runs the schedule itself (learning starts, target copies, exploration), so
-        SB3's own settings for those are not used.
+        SB3's own settings for those are not used. SB3's ``seed`` also seeds the global random
+        generators, as SB3 does.
     """
 
-    def __init__(self, policy, env, loss: str = "mse", **kwargs) -> None:
+    policy_aliases = {
+        **DQN.policy_aliases,
+        "MlpPolicy": SeedBatchedDQNPolicy,
+        "SeedBatchedMlpPolicy": SeedBatchedDQNPolicy,
+    }
+
+    def __init__(
+        self,
+        policy: str | type[DQNPolicy],
+        env,
+        loss: str = "mse",
+        n_seeds: int | None = None,
+        seeds: Sequence[int] | None = None,
+        **kwargs,
+    ) -> None:
         kwargs.setdefault("replay_buffer_class", LearnerReplayBuffer)
         self.loss = loss
         self.successor: NextStepDQN | None = None
+        if seeds is None and n_seeds is not None:
+            if n_seeds < 1:
+                raise ValueError(f"n_seeds must be at least 1, got {n_seeds}")
+            base = kwargs.get("seed")
+            base = _drawn_seed() if base is None else base
+            seeds = range(base, base + n_seeds)
+        if seeds is not None:
+            seeds = [int(seed) for seed in seeds]
+            if not seeds:
+                raise ValueError("seeds must name at least one seed")
+            if self.policy_aliases.get(policy, policy) is not SeedBatchedDQNPolicy:
+                raise ValueError(f"seeds need policy 'MlpPolicy', got {policy!r}")
+            kwargs["policy_kwargs"] = {**(kwargs.get("policy_kwargs") or {}), "seeds": seeds}
+        self.last_losses = np.full(len(seeds or [None]), np.nan)
         super().__init__(policy, env, **kwargs)
         self.set_logger(Logger(folder=None, output_formats=[]))  # the trainer logs; SB3 needs one
 
+    def _setup_model(self) -> None:
+        if self.policy_class is SeedBatchedDQNPolicy and "seeds" not in self.policy_kwargs:
+            seed = _drawn_seed() if self.seed is None else self.seed
+            self.policy_kwargs = {**self.policy_kwargs, "seeds": [seed]}
+        super()._setup_model()
+
+    @property
+    def seed_batched(self) -> bool:
+        """The policy holds stacked seeds (:class:`SeedBatchedDQNPolicy`); false only for SB3's
+        own ``DQNPolicy`` (an exported seed)."""
+        return isinstance(self.policy, SeedBatchedDQNPolicy)
+
+    @property
+    def n_seeds(self) -> int:
+        """K, the number of seeds this learner trains at once."""
+        return self.policy.n_seeds if self.seed_batched else 1
+
+    @property
+    def seeds(self) -> list[int]:
+        """The seed of each network slice."""
+        return list(self.policy.seeds) if self.seed_batched else [self.seed]
+
     def _excluded_save_params(self) -> list[str]:
         # The memory is the run's, not the model's: a loaded learner gets none.
-        return [*super()._excluded_save_params(), "successor", "replay_buffer_kwargs"]
+        excluded = ["successor", "replay_buffer_kwargs", "last_losses"]
+        return [*super()._excluded_save_params(), *excluded]
+
+    def q_values(self, observations: th.Tensor, target: bool = False) -> th.Tensor:
+        """Q-values of every seed, ``[K, B, in] -> [K, B, A]``, of the online network or (with
+        ``target``) of the target network."""
+        network = self.q_net_target if target else self.q_net
+        if self.seed_batched:
+            return network(observations)
+        return network(observations[0]).unsqueeze(0)  # SB3's QNetwork: K = 1
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
-        """``gradient_steps`` steps of the next-timestep TD loss; the mean loss is recorded."""
+        """``gradient_steps`` steps of the next-timestep TD loss (Eq. 4.2.1) for every seed.
+
+        Each minibatch is ``[K, B, ...]`` (the ``[B, ...]`` one of a lone learner's buffer is
+        K = 1). The loss is the sum over seeds of each seed's mean loss, so every seed gets
+        exactly its own gradient (at K = 1 the sum is the mean itself, the same bits), and
+        RMSprop, being elementwise, keeps every seed's state exactly that of an independent
+        RMSprop. Gradient clipping (``max_grad_norm``) scales each seed's gradient by its own
+        norm. The mean loss over the steps is recorded per seed in :attr:`last_losses`
+        (``float64 [K]``) and, averaged over the seeds, in ``last_loss``.
+        """
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         loss_fn = getattr(F, LOSSES[self.loss])
+        n_seeds = self.n_seeds
+        if self.successor is not None and self.successor.n_seeds != n_seeds:
+            raise ValueError(
+                f"this learner has {n_seeds} seeds but its successor {self.successor.n_seeds}"
+            )
         losses = []
         for _ in range(gradient_steps):
-            batch = self.replay_buffer.sample(batch_size)
+            batch = seed_major(self.replay_buffer.sample(batch_size))
             with th.no_grad():
                 if self.successor is None:
                     target = batch.rewards
                 else:
-                    next_q = self.successor.q_net_target(batch.next_observations).max(dim=1)[0]
-                    target = batch.rewards + (1 - batch.dones) * self.gamma * next_q[:, None]
-            q = th.gather(self.q_net(batch.observations), dim=1, index=batch.actions.long())
-            loss = loss_fn(q, target)
+                    next_q = self.successor.q_values(batch.next_observations, target=True)
+                    next_q = next_q.max(dim=2)[0]
+                    target = batch.rewards + (1 - batch.dones) * self.gamma * next_q[..., None]
+            q = th.gather(self.q_values(batch.observations), dim=2, index=batch.actions.long())
+            if n_seeds == 1:  # one fused reduction: the same bits as the sum of one mean
+                loss = loss_fn(q, target)
+                per_seed = loss.detach().reshape(1)
+            else:
+                per_seed = loss_fn(q, target, reduction="none").mean(dim=(1, 2))
+                loss, per_seed = per_seed.sum(), per_seed.detach()
             self.policy.optimizer.zero_grad()
             loss.backward()
-            if np.isfinite(self.max_grad_norm):
-                th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+            if math.isfinite(self.max_grad_norm):
+                self._clip_gradients()
             self.policy.optimizer.step()
-            losses.append(loss.item())
+            losses.append(per_seed)
         self._n_updates += gradient_steps
-        self.last_loss = float(np.mean(losses))
+        if not losses:
+            self.last_losses = np.full(n_seeds, np.nan)
+        elif len(losses) == 1:
+            self.last_losses = losses[0].numpy().astype(np.float64)
+        else:
+            self.last_losses = th.stack(losses).numpy().mean(axis=0, dtype=np.float64)
+        self.last_loss = float(self.last_losses[0] if n_seeds == 1 else self.last_losses.mean())
+
+    def _clip_gradients(self) -> None:
+        if self.seed_batched:
+            clip_grad_norm_per_seed_(self.policy.q_net.parameters(), self.max_grad_norm)
+        else:
+            th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
 
     @th.no_grad()
     def history_q_values(self, history_features: th.Tensor, context: th.Tensor) -> th.Tensor:
         """Q-values of every history at once, sharing the context (thesis Alg. 2).
 
         The first linear layer is split into its history columns and its context columns, so the
-        context (sigma_t and earlier rules, identical for every history) is multiplied once
-        instead of once per history.
+        context (sigma_t and earlier rules, identical for every history) is multiplied once per
+        seed instead of once per history.
 
-        :param history_features: ``[n_histories, d_history]`` one-hot AOH rows.
-        :param context: ``[d_context]``.
-        :return: ``[n_histories, n_actions]``.
+        :param history_features: ``[n_histories, d_history]`` one-hot AOH rows (all seeds).
+        :param context: ``[K, d_context]``, one context per seed; or ``[d_context]``, one
+            context for every seed.
+        :return: ``[K, n_histories, n_actions]``; ``[n_histories, n_actions]`` for a 1-D
+            context when K = 1 (a lone learner).
         """
-        layers = self.q_net.q_net
+        network = self.q_net
+        if isinstance(network, SeedBatchedQNetwork):
+            if context.dim() == 2:
+                return network.history_q_values(history_features, context)
+            q = network.history_q_values(history_features, context.expand(network.n_seeds, -1))
+            return q[0] if network.n_seeds == 1 else q
+        layers = network.q_net  # SB3's QNetwork (an exported seed): K = 1
         first = layers[0]
         d = history_features.shape[1]
         hidden = history_features @ first.weight[:, :d].T + (
-            first.weight[:, d:] @ context + first.bias
+            first.weight[:, d:] @ context.reshape(-1) + first.bias
         )
         for layer in layers[1:]:
             hidden = layer(hidden)
-        return hidden
+        return hidden if context.dim() == 1 else hidden.unsqueeze(0)
 
     def sync_target(self) -> None:
-        """Copy the online network into the target network."""
+        """Copy the online network into the target network (every seed)."""
         self.q_net_target.load_state_dict(self.q_net.state_dict())
 
     def state_dict(self) -> dict:
-        """Everything this learner needs to continue bit for bit (its checkpoint part)."""
+        """Everything this learner needs to continue bit for bit (its checkpoint part), for the
+        whole batch of seeds."""
         return {
             "policy": self.policy.state_dict(),
             "optimizer": self.policy.optimizer.state_dict(),
@@ -109,10 +242,153 @@ class NextStepDQN(DQN):
         }
 
     def load_state_dict(self, state: dict) -> None:
-        self.policy.load_state_dict(state["policy"])
-        self.policy.optimizer.load_state_dict(state["optimizer"])
+        """Restore :meth:`state_dict` (a checkpoint of a learner with SB3's unbatched policy,
+        as written before seed batching, is read into K = 1)."""
+        self._set_policy_and_optimizer(state["policy"], state["optimizer"])
         self._n_updates = state["n_updates"]
         self.replay_buffer.load_state_dict(state["replay"])
+
+    @classmethod
+    def load(cls, path, env=None, device="auto", **kwargs) -> NextStepDQN:
+        """SB3's ``load``; the zip of a lone learner (SB3's ``MlpPolicy``, as :meth:`save`
+        writes it) gives a K = 1 seed-batched learner with exactly its parameters and RMSprop
+        state, so it computes exactly as the learner that was saved."""
+        model = super().load(path, env=env, device=device, **kwargs)
+        if not model.seed_batched:
+            model._batch_lone_policy()
+        return model
+
+    def _batch_lone_policy(self) -> None:
+        """Replace SB3's ``DQNPolicy`` by the K = 1 seed-batched policy holding the same
+        parameters and optimizer state."""
+        lone = self.policy
+        self.policy_class = SeedBatchedDQNPolicy
+        seed = 0 if self.seed is None else self.seed  # its initialisation is overwritten below
+        self.policy_kwargs = {**self.policy_kwargs, "seeds": [seed]}
+        self.policy = SeedBatchedDQNPolicy(
+            self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs
+        ).to(self.device)
+        self._create_aliases()
+        self._set_policy_and_optimizer(lone.state_dict(), lone.optimizer.state_dict())
+
+    def _set_policy_and_optimizer(self, policy: dict, optimizer: dict) -> None:
+        if self.seed_batched and _is_unbatched(policy):
+            if self.n_seeds != 1:
+                raise ValueError(f"one seed's state cannot fill a learner of {self.n_seeds}")
+            self.policy.load_seed_state_dict(0, policy)
+            optimizer = stacked_optimizer_state(optimizer)
+        else:
+            self.policy.load_state_dict(policy)
+        self.policy.optimizer.load_state_dict(optimizer)
+
+    def export_seed(self, k: int, env=None) -> NextStepDQN:
+        """Seed ``k`` as an ordinary single-seed learner with SB3's own ``MlpPolicy`` module
+        (``DQNPolicy``, the same ``net_arch``): its online and target networks and its RMSprop
+        state are seed k's, its ``seed`` is ``seeds[k]``, it has no memory. Its ``save`` writes
+        the standard SB3 zip of a lone run. The global random state is left as it was.
+
+        :param k: the seed's index, ``0 <= k < n_seeds``.
+        :param env: the (agent, t) view; this learner's environment by default.
+        """
+        if not 0 <= k < self.n_seeds:
+            raise IndexError(f"seed index {k} out of range for {self.n_seeds} seeds")
+        policy_kwargs = {key: v for key, v in self.policy_kwargs.items() if key != "seeds"}
+        lone = NextStepDQN(
+            DQNPolicy,
+            None,
+            loss=self.loss,
+            **{name: getattr(self, name) for name in _EXPORTED_SETTINGS},
+            policy_kwargs=policy_kwargs,
+            replay_buffer_kwargs={},
+            device=self.device,
+            _init_setup_model=False,
+        )  # fmt: skip
+        lone.observation_space, lone.action_space, lone.n_envs = (
+            self.observation_space, self.action_space, 1,
+        )  # fmt: skip
+        with th.random.fork_rng(devices=[]):  # SB3 draws an initialisation, overwritten below
+            lone._setup_model()
+        env = self.env if env is None else env
+        if env is not None:
+            lone.set_env(env)
+        lone.seed = self.seeds[k]
+        if self.seed_batched:
+            lone.policy.load_state_dict(self.policy.seed_state_dict(k))
+            lone.policy.optimizer.load_state_dict(
+                seed_optimizer_state(self.policy.optimizer.state_dict(), k)
+            )
+        else:
+            lone.policy.load_state_dict(self.policy.state_dict())
+            lone.policy.optimizer.load_state_dict(self.policy.optimizer.state_dict())
+        lone._n_updates = self._n_updates
+        lone.last_losses = self.last_losses[k : k + 1].copy()
+        if hasattr(self, "last_loss"):
+            lone.last_loss = float(self.last_losses[k])
+        return lone
+
+    def save_seed(self, k: int, path, env=None) -> None:
+        """Write seed ``k`` as the standard SB3 zip of a lone run (:meth:`export_seed`)."""
+        self.export_seed(k, env).save(path)
+
+    def save(self, path, exclude=None, include=None) -> None:
+        """SB3's ``save``. A lone learner (K = 1) is written as the standard zip of SB3's
+        ``MlpPolicy`` (:meth:`save_seed` of its one seed); a batch as one zip of the batch."""
+        if self.seed_batched and self.n_seeds == 1:
+            self.export_seed(0).save(path, exclude, include)
+        else:
+            super().save(path, exclude, include)
+
+
+#: The SB3 settings an exported seed takes from its batch.
+_EXPORTED_SETTINGS = (
+    "learning_rate", "buffer_size", "learning_starts", "batch_size", "tau", "gamma",
+    "target_update_interval", "max_grad_norm",
+)  # fmt: skip
+
+
+def _drawn_seed() -> int:
+    """A seed for a learner given none, drawn from torch's global generator (so an unseeded
+    learner is as random, and as reproducible under ``torch.manual_seed``, as SB3's)."""
+    return int(th.randint(2**31 - 1, ()))
+
+
+def _is_unbatched(state: dict) -> bool:
+    """``state`` is the state dict of SB3's ``DQNPolicy`` (keys ``q_net.q_net.0.weight``...)."""
+    return "q_net.q_net.0.weight" in state and "q_net.layers.0.weight" not in state
+
+
+def seed_major(batch: ReplayBufferSamples) -> ReplayBufferSamples:
+    """A minibatch with a leading seed dimension: ``[K, B, ...]`` as is, ``[B, ...]`` as
+    K = 1."""
+    if batch.observations.dim() == 3:
+        return batch
+    return ReplayBufferSamples(
+        observations=batch.observations.unsqueeze(0),
+        actions=batch.actions.unsqueeze(0),
+        next_observations=batch.next_observations.unsqueeze(0),
+        dones=batch.dones.unsqueeze(0),
+        rewards=batch.rewards.unsqueeze(0),
+        discounts=None if batch.discounts is None else batch.discounts.unsqueeze(0),
+    )
+
+
+@th.no_grad()
+def clip_grad_norm_per_seed_(parameters, max_norm: float) -> th.Tensor:
+    """Clip each seed's gradient by its own total 2-norm, as ``torch.nn.utils.clip_grad_norm_``
+    clips a lone network's: ``g_k <- g_k * min(1, max_norm / (norm_k + 1e-6))``.
+
+    :param parameters: parameters whose first dimension is the seed (``[K, ...]``).
+    :param max_norm: the largest norm a seed's gradient keeps.
+    :return: each seed's norm before clipping, ``[K]``.
+    """
+    grads = [p.grad for p in parameters if p.grad is not None]
+    n_seeds = grads[0].shape[0]
+    norms = th.stack([th.linalg.vector_norm(g.reshape(n_seeds, -1), dim=1) for g in grads])
+    total = th.linalg.vector_norm(norms, dim=0)
+    scale = th.clamp(max_norm / (total + 1e-6), max=1.0)
+    for g in grads:
+        g.mul_(scale.view(-1, *([1] * (g.dim() - 1))))
+    return total
 
 
 def link_successors(learners: Sequence[Sequence[NextStepDQN]]) -> None:

@@ -1,0 +1,358 @@
+"""K independent seeds' Q-networks as stacked parameters: one SB3 policy for K runs at once.
+
+:class:`SeedBatchedQNetwork` has exactly the architecture of SB3's ``MlpPolicy`` Q-network
+(``create_mlp``: Linear, activation, ..., Linear; ``net_arch=[hidden]`` or ``[]``), but every
+parameter carries a leading seed dimension: weights ``[K, out, in]``, biases ``[K, out]``. Its
+forward pass maps ``[K, B, in]`` to ``[K, B, A]`` with one ``torch.baddbmm`` per layer, so one
+forward/backward/RMSprop step trains all K seeds. Nothing couples the seeds: every operation is
+per slice, and RMSprop is elementwise, so a loss summed over seeds gives each seed exactly its own
+gradient and optimizer state.
+
+**Initialisation.** Seed k's slice is drawn from its own ``torch.Generator`` seeded with
+``seeds[k]``, layer by layer in ``create_mlp``'s order, each layer exactly as
+``nn.Linear.reset_parameters`` draws it (weight: ``kaiming_uniform_(a=sqrt(5))``, then bias:
+``uniform_(-1/sqrt(fan_in), 1/sqrt(fan_in))``). So a seed's initial parameters depend on its
+own seed only, never on its companions or on the global RNG, and they are exactly those of SB3's
+standard ``MlpPolicy`` built right after ``torch.manual_seed(seeds[k])``, which is what SB3's
+``DQN(..., seed=seeds[k])`` does (tested).
+
+Why ``baddbmm`` on feature-major columns (``W x + b`` per seed, see :class:`BatchedLinear`): it
+was the fastest form measured on one CPU thread (torch 2.13; one RMSprop TD step, batch 50): as
+fast as ``baddbmm`` on rows, and 10-30 % faster than ``einsum`` or ``matmul`` plus bias, at
+10 inputs; 2.2 times faster than any of them at 2,602 inputs and K = 50 (3.4 against 7.6-7.8 ms).
+And every seed's slice of its forward pass, backward pass and RMSprop step is bitwise what the
+same seed computes alone, at any K (tested). The time of one TD step at K = 1, 10, 50:
+``python -m sb3_sigma.learning.seed_batch``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.dqn.policies import DQNPolicy
+from torch import nn
+
+
+class BatchedLinear(nn.Module):
+    """K independent ``nn.Linear(in_features, out_features)`` layers, one per seed.
+
+    It works on feature-major columns, ``[K, in, B] -> [K, out, B]`` (``W_k x_k + b_k`` for every
+    seed k at once), so that autograd forms each weight's gradient as ``grad @ x^T``, directly in
+    the weight's ``[K, out, in]`` layout; the row form ``x W^T`` was up to 2.2 times slower (see
+    the module docstring).
+
+    :param n_seeds: K.
+    :param in_features: inputs per seed.
+    :param out_features: outputs per seed.
+    """
+
+    def __init__(self, n_seeds: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        self.in_features, self.out_features = in_features, out_features
+        # weight before bias: the order of nn.Linear, so optimizer states line up with SB3's.
+        self.weight = nn.Parameter(th.empty(n_seeds, out_features, in_features))
+        self.bias = nn.Parameter(th.empty(n_seeds, out_features))
+
+    def reset_seed(self, k: int, generator: th.Generator) -> None:
+        """Draw seed ``k``'s slice from ``generator`` exactly as ``nn.Linear`` draws its own."""
+        with th.no_grad():
+            nn.init.kaiming_uniform_(self.weight[k], a=math.sqrt(5), generator=generator)
+            bound = 1 / math.sqrt(self.in_features) if self.in_features > 0 else 0.0
+            nn.init.uniform_(self.bias[k], -bound, bound, generator=generator)
+
+    def forward(self, columns: th.Tensor) -> th.Tensor:
+        """``[K, in, B] -> [K, out, B]``."""
+        return th.baddbmm(self.bias.unsqueeze(2), self.weight, columns)
+
+    def extra_repr(self) -> str:
+        n_seeds = self.weight.shape[0]
+        return f"n_seeds={n_seeds}, in_features={self.in_features}, out={self.out_features}"
+
+
+_PARTS = ("weight", "bias")
+
+
+class SeedBatchedQNetwork(BasePolicy):
+    """K seeds' Q-networks with the architecture of SB3's ``QNetwork`` for a flat ``Box`` input.
+
+    Shapes: ``forward`` maps ``[K, B, in]`` to ``[K, B, A]``. A 2-D input ``[B, in]`` means the
+    same observations for every seed and gives ``[K, B, A]``, or ``[B, A]`` when K = 1, which is
+    the contract of SB3's ``QNetwork`` (so ``predict`` and code written for a lone learner work
+    unchanged at K = 1).
+
+    :param observation_space: a flat ``Box`` (the learner's input).
+    :param action_space: ``Discrete(A)``.
+    :param seeds: one seed per network slice (K = ``len(seeds)``); see the module docstring.
+    :param net_arch: hidden layer sizes, as SB3's (``[hidden]`` or ``[]``).
+    :param activation_fn: the activation between layers.
+    :param normalize_images: unused (flat inputs), kept for SB3's constructor contract.
+    """
+
+    action_space: spaces.Discrete
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Discrete,
+        seeds: Sequence[int],
+        net_arch: list[int] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        normalize_images: bool = True,
+    ) -> None:
+        super().__init__(observation_space, action_space, normalize_images=normalize_images)
+        if len(observation_space.shape) != 1:
+            raise ValueError(
+                f"a seed-batched Q-network takes a flat Box input, got shape "
+                f"{observation_space.shape}"
+            )
+        if not seeds:
+            raise ValueError("a seed-batched Q-network needs at least one seed")
+        self.seeds = [int(seed) for seed in seeds]
+        self.net_arch = [64, 64] if net_arch is None else list(net_arch)
+        self.activation_fn = activation_fn
+        self.activation = activation_fn()
+        sizes = [int(observation_space.shape[0]), *self.net_arch, int(action_space.n)]
+        self.layers = nn.ModuleList(
+            BatchedLinear(len(self.seeds), n_in, n_out)
+            for n_in, n_out in zip(sizes[:-1], sizes[1:], strict=False)
+        )
+        for k, seed in enumerate(self.seeds):
+            generator = th.Generator().manual_seed(seed)
+            for layer in self.layers:
+                layer.reset_seed(k, generator)
+
+    @property
+    def n_seeds(self) -> int:
+        return len(self.seeds)
+
+    def forward(self, obs: th.Tensor) -> th.Tensor:
+        """Q-values, ``[K, B, in] -> [K, B, A]`` (see the class docstring for 2-D inputs)."""
+        x = obs.float()
+        lone = x.dim() == 2
+        if lone:
+            x = x.unsqueeze(0).expand(self.n_seeds, -1, -1)
+        q = self.column_forward(x.transpose(1, 2), 0).transpose(1, 2)
+        return q[0] if lone and self.n_seeds == 1 else q
+
+    def column_forward(self, columns: th.Tensor, start: int) -> th.Tensor:
+        """Layers ``start..`` on feature-major columns ``[K, width, B]`` (the activation before
+        each layer but the first), giving ``[K, A, B]``."""
+        for j in range(start, len(self.layers)):
+            if j > 0:
+                columns = self.activation(columns)
+            columns = self.layers[j](columns)
+        return columns
+
+    def history_q_values(self, history_features: th.Tensor, context: th.Tensor) -> th.Tensor:
+        """Q-values of every history for every seed, the first layer split into its history
+        columns and its context columns, so each seed's context is multiplied once, not once per
+        history (thesis Alg. 2).
+
+        :param history_features: ``[n_histories, d_history]``, shared by all seeds.
+        :param context: ``[K, d_context]``, one context per seed.
+        :return: ``[K, n_histories, A]``.
+        """
+        first = self.layers[0]
+        d = history_features.shape[1]
+        weight, shared = first.weight, first.bias.unsqueeze(2)
+        if weight.shape[2] > d:  # a context to add (i-DQN has none)
+            shared = th.baddbmm(shared, weight[:, :, d:], context.unsqueeze(2))
+        histories = history_features.T.expand(weight.shape[0], -1, -1)
+        hidden = th.baddbmm(shared, weight[:, :, :d], histories)  # [K, out, n_histories]
+        return self.column_forward(hidden, 1).transpose(1, 2)
+
+    def _predict(self, observation: th.Tensor, deterministic: bool = True) -> th.Tensor:
+        return self(observation).argmax(dim=-1)
+
+    def seed_state_dict(self, k: int) -> dict[str, th.Tensor]:
+        """Seed ``k``'s parameters, copied, under the keys of SB3's ``QNetwork``
+        (``q_net.0.weight``, ``q_net.0.bias``, ``q_net.2.weight``, ...)."""
+        state = {}
+        for j, layer in enumerate(self.layers):
+            state[f"q_net.{2 * j}.weight"] = layer.weight[k].detach().clone()
+            state[f"q_net.{2 * j}.bias"] = layer.bias[k].detach().clone()
+        return state
+
+    def load_seed_state_dict(self, k: int, state: dict[str, th.Tensor]) -> None:
+        """Set seed ``k``'s parameters from a state dict of SB3's ``QNetwork`` with this
+        architecture (the inverse of :meth:`seed_state_dict`)."""
+        expected = {f"q_net.{2 * j}.{name}" for j in range(len(self.layers)) for name in _PARTS}
+        if set(state) != expected:
+            raise KeyError(
+                f"not the state of an SB3 QNetwork with net_arch {self.net_arch}: expected keys "
+                f"{sorted(expected)}, got {sorted(state)}"
+            )
+        with th.no_grad():
+            for j, layer in enumerate(self.layers):
+                for name in _PARTS:
+                    getattr(layer, name)[k].copy_(state[f"q_net.{2 * j}.{name}"])
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(seeds=self.seeds, net_arch=self.net_arch, activation_fn=self.activation_fn)
+        return data
+
+
+class SeedBatchedDQNPolicy(DQNPolicy):
+    """SB3's ``DQNPolicy`` whose ``q_net`` and ``q_net_target`` are :class:`SeedBatchedQNetwork`.
+
+    The optimizer (RMSprop in this project) sees the stacked parameters; since it is
+    elementwise, every seed's slice follows exactly the trajectory of an independent optimizer.
+
+    :param seeds: one seed per network slice (K = ``len(seeds)``).
+    :param kwargs: SB3's ``DQNPolicy`` arguments (``net_arch``, ``activation_fn``,
+        ``optimizer_class``, ...).
+    """
+
+    q_net: SeedBatchedQNetwork
+    q_net_target: SeedBatchedQNetwork
+
+    def __init__(self, *args, seeds: Sequence[int] = (0,), **kwargs) -> None:
+        self.seeds = [int(seed) for seed in seeds]  # before DQNPolicy builds the networks
+        super().__init__(*args, **kwargs)
+
+    @property
+    def n_seeds(self) -> int:
+        return len(self.seeds)
+
+    def make_q_net(self) -> SeedBatchedQNetwork:
+        return SeedBatchedQNetwork(seeds=self.seeds, **self.net_args).to(self.device)
+
+    def seed_state_dict(self, k: int) -> dict[str, th.Tensor]:
+        """Seed ``k``'s online and target networks as the state dict of SB3's ``DQNPolicy``
+        (``q_net.q_net.0.weight``, ..., ``q_net_target.q_net.0.weight``, ...)."""
+        return {
+            f"{name}.{key}": value
+            for name in _NETWORKS
+            for key, value in getattr(self, name).seed_state_dict(k).items()
+        }
+
+    def load_seed_state_dict(self, k: int, state: dict[str, th.Tensor]) -> None:
+        """Set seed ``k``'s online and target networks from the state dict of SB3's
+        ``DQNPolicy`` with this architecture (the inverse of :meth:`seed_state_dict`)."""
+        for name in _NETWORKS:
+            prefix = f"{name}."
+            part = {key[len(prefix) :]: v for key, v in state.items() if key.startswith(prefix)}
+            getattr(self, name).load_seed_state_dict(k, part)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(seeds=self.seeds)
+        return data
+
+
+_NETWORKS = ("q_net", "q_net_target")
+
+
+def seed_optimizer_state(state: dict[str, Any], k: int) -> dict[str, Any]:
+    """Seed ``k``'s part of the state dict of an optimizer over stacked ``[K, ...]`` parameters
+    (as that optimizer over seed k's parameters alone would hold it): every per-parameter tensor
+    is sliced, scalars such as RMSprop's ``step`` are copied."""
+    return _map_optimizer_state(state, lambda value: value[k].clone())
+
+
+def stacked_optimizer_state(state: dict[str, Any]) -> dict[str, Any]:
+    """The state dict of an optimizer over one network's parameters as that of the same
+    optimizer over the K = 1 stacked parameters (the inverse of :func:`seed_optimizer_state`
+    for K = 1)."""
+    return _map_optimizer_state(state, lambda value: value.unsqueeze(0).clone())
+
+
+def _map_optimizer_state(state: dict[str, Any], per_parameter) -> dict[str, Any]:
+    def convert(value):
+        if not isinstance(value, th.Tensor):
+            return value
+        return per_parameter(value) if value.dim() > 0 else value.clone()
+
+    return {
+        "state": {
+            index: {name: convert(value) for name, value in entry.items()}
+            for index, entry in state["state"].items()
+        },
+        "param_groups": [dict(group) for group in state["param_groups"]],
+    }
+
+
+def benchmark_td_step(
+    seed_counts: Sequence[int] = (1, 10, 50),
+    batch_size: int = 50,
+    n_actions: int = 3,
+    repeats: int = 5,
+) -> list[dict[str, Any]]:
+    """Print and return the time of one TD step (:meth:`NextStepDQN.train` with one gradient
+    step, its successor K-seeded too) for K seeds at once, on one torch thread, for the
+    learner sizes of issue 9: 10 inputs linear, 2,602 inputs linear, 2,602 -> 100 -> A.
+    Minibatches are fixed random tensors, so sampling is not timed. Not a test.
+
+    :param seed_counts: the K to time.
+    :param batch_size: B.
+    :param n_actions: A.
+    :param repeats: timing repeats (the best is reported).
+    """
+    import timeit
+
+    import gymnasium as gym
+    import numpy as np
+    from stable_baselines3.common.type_aliases import ReplayBufferSamples
+
+    from .dqn import NextStepDQN
+
+    class Spaces(gym.Env):
+        def __init__(self, n_inputs: int) -> None:
+            self.observation_space = spaces.Box(0.0, 1.0, (n_inputs,), np.float32)
+            self.action_space = spaces.Discrete(n_actions)
+
+    class Fixed:
+        def __init__(self, samples: ReplayBufferSamples) -> None:
+            self.samples = samples
+
+        def sample(self, batch_size: int, env=None) -> ReplayBufferSamples:
+            return self.samples
+
+    th.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    rows = []
+    for n_inputs, hidden in ((10, 0), (2_602, 0), (2_602, 100)):
+        for n_seeds in seed_counts:
+
+            def learner(seed: int, n_inputs=n_inputs, hidden=hidden, n_seeds=n_seeds):
+                return NextStepDQN(
+                    "MlpPolicy", Spaces(n_inputs), seeds=range(seed, seed + n_seeds),
+                    learning_rate=1e-3, gamma=1.0, max_grad_norm=math.inf,
+                    replay_buffer_kwargs={}, device="cpu",
+                    policy_kwargs={"net_arch": [hidden] if hidden else [],
+                                   "optimizer_class": th.optim.RMSprop},
+                )  # fmt: skip
+
+            model, model.successor = learner(0), learner(1_000)
+            shape = (n_seeds, batch_size)
+            model.replay_buffer = Fixed(
+                ReplayBufferSamples(
+                    observations=th.rand(*shape, n_inputs),
+                    actions=th.from_numpy(rng.integers(0, n_actions, (*shape, 1))),
+                    next_observations=th.rand(*shape, n_inputs),
+                    dones=th.zeros(*shape, 1),
+                    rewards=th.rand(*shape, 1),
+                    discounts=None,
+                )
+            )
+            model.train(1, batch_size)
+            start = timeit.default_timer()
+            model.train(1, batch_size)
+            number = max(5, int(0.2 / max(timeit.default_timer() - start, 1e-6)))
+            best = min(timeit.repeat(lambda m=model: m.train(1, batch_size), number=number,
+                                     repeat=repeats)) / number  # fmt: skip
+            label = f"{n_inputs} -> {hidden} -> {n_actions}" if hidden else f"{n_inputs} linear"
+            rows.append({"net": label, "K": n_seeds, "ms": 1e3 * best})
+            print(f"{label:>18}  K = {n_seeds:3d}: {1e3 * best:8.3f} ms per TD step, "
+                  f"{1e3 * best / n_seeds:7.4f} ms per seed", flush=True)  # fmt: skip
+    return rows
+
+
+if __name__ == "__main__":  # python -m sb3_sigma.learning.seed_batch
+    benchmark_td_step()
