@@ -29,18 +29,18 @@ def dense_inputs(memory, layout, slots):
     t = layout.t
     sigmas = memory.sigmas[t].gather(slots) if memory.sigmas else None
     rules = memory.rules[t].gather(slots) if memory.rules else None
-    return layout.encode(memory.histories[slots, layout.agent, t], sigmas, rules)
+    return layout.encode(memory.histories[0, slots, layout.agent, t], sigmas, rules)
 
 
 def _expected_loss(trainer, i, t):
     """The squared TD error of Eq. 4.2.1, computed by hand on the learner's next minibatch."""
     learner = trainer.learners[i][t]
     buffer = learner.replay_buffer
-    rng = copy.deepcopy(buffer.rng)
+    rng = copy.deepcopy(buffer.rngs[0])  # the one seed's sampler
     slots = rng.integers(0, trainer.memory.size, size=trainer.config.batch_size)
     memory = trainer.memory
     x = th.from_numpy(dense_inputs(memory, trainer.layouts[i][t], slots))
-    r = th.from_numpy(memory.rewards[slots, t]).double()
+    r = th.from_numpy(memory.rewards[0, slots, t]).double()
     if t + 1 < trainer.config.horizon:
         x1 = dense_inputs(memory, trainer.layouts[i][t + 1], slots)
         with th.no_grad():
@@ -49,7 +49,7 @@ def _expected_loss(trainer, i, t):
             )
     else:
         target = r
-    actions = th.from_numpy(memory.actions[slots, i, t])
+    actions = th.from_numpy(memory.actions[0, slots, i, t])
     with th.no_grad():
         q = learner.q_net(x).gather(1, actions[:, None])[:, 0].double()
     return float(((q - target) ** 2).mean())

@@ -68,11 +68,12 @@ def test_episode_memory_is_a_fifo_ring_with_state_round_trip():
             rng.dirichlet(np.ones(8)).astype(np.float32),
         ]
         rules = [np.eye(3, dtype=np.float32)[k % 3], np.zeros(18, dtype=np.float32)]
-        memory.add(np.full((2, 2), k), np.full((2, 2), k % 3), np.array([k, -k]), sigmas, rules)
+        one_seed = [[row[None] for row in rows] for rows in (sigmas, rules)]
+        memory.add(np.full((1, 2, 2), k), np.full((1, 2, 2), k % 3), np.array([[k, -k]]), *one_seed)
         episodes.append(sigmas)
     assert memory.size == 3 and memory.pos == 2
-    assert sorted(memory.histories[:, 0, 0]) == [2, 3, 4]  # the two oldest were overwritten
-    slot_of_4 = int(np.flatnonzero(memory.histories[:, 0, 0] == 4)[0])
+    assert sorted(memory.histories[0, :, 0, 0]) == [2, 3, 4]  # the two oldest were overwritten
+    slot_of_4 = int(np.flatnonzero(memory.histories[0, :, 0, 0] == 4)[0])
     sigma, rules = (context(1, memory, [slot_of_4], k) for k in (8, 18))
     np.testing.assert_array_equal(sigma[0], episodes[4][1])
     np.testing.assert_array_equal(rules[0], np.zeros(18))
@@ -95,3 +96,30 @@ def test_dense_pool_reuses_released_rows():
         column.put(k % 2, row)
     assert len(column.pool) == 16  # never more than two rows alive
     np.testing.assert_array_equal(column.gather(np.array([0, 1])), np.stack(rows[-2:]))
+
+
+def test_seeds_keep_their_own_episodes_and_share_stored_contexts():
+    """K seeds in one ring: seed k's minibatch reads only seed k's episodes; a context several
+    seeds hold is stored once."""
+    from sb3_sigma.core.inputs import input_layout
+    from sb3_sigma.core.problems import dectiger
+
+    layout = input_layout(dectiger(), 1, 1, sees_sigma=True)
+    memory = EpisodeMemory(capacity=4, n_agents=2, horizon=2, sigma_sizes=[2, 72], n_seeds=3)
+    rng = np.random.default_rng(5)
+    for k in range(6):
+        histories = rng.integers(0, 6, size=(3, 2, 2))
+        sigma_1 = np.stack([np.full(72, 1 / 72), np.eye(72)[k], np.eye(72)[5 - k]]).astype(
+            np.float32
+        )
+        sigma_0 = np.full((3, 2), 0.5, dtype=np.float32)  # b0: the same for every seed
+        memory.add(histories, histories % 3, rng.random((3, 2)), [sigma_0, sigma_1])
+    assert memory.sigmas[0].refcount == {0: 12}  # 3 seeds x 4 slots, one stored row
+    slots = np.array([[0, 1], [2, 3], [3, 0]])
+    batch = memory.inputs(layout, slots)
+    assert batch.shape == (3, 2, layout.input_size)
+    for k in range(3):
+        expected = layout.encode(
+            memory.histories[k, slots[k], 1, 1], memory.sigmas[1].gather(k * 4 + slots[k])
+        )
+        np.testing.assert_array_equal(batch[k], expected)

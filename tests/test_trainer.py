@@ -75,7 +75,7 @@ def test_lockstep_one_episode_and_one_gradient_step_per_learner(tmp_path):
         for learner in chain:
             assert learner._n_updates == 30 - 20 + 1
     # AOH indices grow as idx * 6 + a * 2 + o
-    histories, actions = trainer.memory.histories[:30], trainer.memory.actions[:30]
+    histories, actions = trainer.memory.histories[0, :30], trainer.memory.actions[0, :30]
     assert (histories[:, :, 0] == 0).all()
     np.testing.assert_array_equal(histories[:, :, 1] // 2, actions[:, :, 0])
 

@@ -92,7 +92,7 @@ def build_learners(
                         "memory": memory,
                         "layout": view.layout,
                         "next_layout": chain[t + 1].layout if t + 1 < h else None,
-                        "seed": config.seed * 7_919 + i * h + t,
+                        "seeds": [config.seed * 7_919 + i * h + t],
                     },
                     seed=config.seed * 1_000 + i * h + t,
                     device="cpu",

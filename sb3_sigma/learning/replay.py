@@ -140,14 +140,21 @@ class ContextColumn:
 
 
 class EpisodeMemory:
-    """A FIFO ring of the last ``capacity`` training episodes.
+    """A FIFO ring of the last ``capacity`` training episodes of each of K seeds.
 
-    :param capacity: episodes kept (the thesis's memory size, 20,000).
+    The seeds run in lockstep (one episode each per iteration), so they share the ring's
+    position; their episodes never mix. Contexts of all seeds share one
+    :class:`ContextColumn` per step (slot ``k * capacity + position``), so a value several seeds
+    hold (sigma_0 is b0 for all) is stored once, and a minibatch of all seeds is gathered in one
+    operation.
+
+    :param capacity: episodes kept per seed (the thesis's memory size, 20,000).
     :param n_agents: number of agents.
     :param horizon: steps per episode.
     :param sigma_sizes: length of the flattened sigma_t per step, or ``None`` to store no sigma.
     :param rule_sizes: length of the flattened decision rules stored per step (the rules of agents
         0..n-2, which later agents see), or ``None`` to store none.
+    :param n_seeds: K, the seeds trained together.
     """
 
     def __init__(
@@ -157,19 +164,22 @@ class EpisodeMemory:
         horizon: int,
         sigma_sizes: Sequence[int] | None = None,
         rule_sizes: Sequence[int] | None = None,
+        n_seeds: int = 1,
     ) -> None:
-        self.capacity = capacity
-        self.horizon = horizon
-        self.histories = np.zeros((capacity, n_agents, horizon), dtype=np.int64)
-        self.actions = np.zeros((capacity, n_agents, horizon), dtype=np.int64)
-        self.rewards = np.zeros((capacity, horizon), dtype=np.float32)
+        self.capacity, self.horizon, self.n_seeds = capacity, horizon, n_seeds
+        shape = (n_seeds, capacity, n_agents, horizon)
+        self.histories = np.zeros(shape, dtype=np.int64)
+        self.actions = np.zeros(shape, dtype=np.int64)
+        self.rewards = np.zeros((n_seeds, capacity, horizon), dtype=np.float32)
         self.sigmas = self._columns(sigma_sizes)
         self.rules = self._columns(rule_sizes)
         self.pos = 0
         self.size = 0
 
     def _columns(self, sizes: Sequence[int] | None) -> list[ContextColumn] | None:
-        return None if sizes is None else [ContextColumn(self.capacity, k) for k in sizes]
+        if sizes is None:
+            return None
+        return [ContextColumn(self.n_seeds * self.capacity, k) for k in sizes]
 
     def add(
         self,
@@ -179,46 +189,55 @@ class EpisodeMemory:
         sigmas: Sequence[np.ndarray] | None = None,
         rules: Sequence[np.ndarray] | None = None,
     ) -> None:
-        """Store one episode, overwriting the oldest once full.
+        """Store one episode of every seed, overwriting the oldest once full.
 
-        :param histories: AOH index of each agent at each step, ``[n_agents, horizon]``.
-        :param actions: action of each agent at each step, ``[n_agents, horizon]``.
-        :param rewards: reward of each step, ``[horizon]``.
-        :param sigmas: flattened sigma_t per step (when the memory stores sigma).
-        :param rules: flattened rules of agents 0..n-2 per step (when the memory stores rules).
+        :param histories: AOH index of each agent at each step, ``[K, n_agents, horizon]``.
+        :param actions: action of each agent at each step, ``[K, n_agents, horizon]``.
+        :param rewards: reward of each step, ``[K, horizon]``.
+        :param sigmas: per step, the flattened sigma_t of every seed, ``[K, size]`` (when the
+            memory stores sigma).
+        :param rules: per step, the flattened rules of agents 0..n-2 of every seed, ``[K, size]``
+            (when the memory stores rules).
         """
-        k = self.pos
-        self.histories[k] = histories
-        self.actions[k] = actions
-        self.rewards[k] = rewards
+        slot = self.pos
+        self.histories[:, slot] = histories
+        self.actions[:, slot] = actions
+        self.rewards[:, slot] = rewards
         for columns, rows in ((self.sigmas, sigmas), (self.rules, rules)):
             if columns is not None:
-                for column, row in zip(columns, rows, strict=True):
-                    column.put(k, row)
-        self.pos = (k + 1) % self.capacity
+                for column, step_rows in zip(columns, rows, strict=True):
+                    for k in range(self.n_seeds):
+                        column.put(k * self.capacity + slot, step_rows[k])
+        self.pos = (slot + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
     def clear(self) -> None:
         """Forget every episode (used when a forcing phase ends)."""
         for columns in (self.sigmas, self.rules):
             for column in columns or ():
-                for slot in range(self.capacity):
+                for slot in range(self.n_seeds * self.capacity):
                     column.release(slot)
         self.pos = 0
         self.size = 0
 
+    def ring_slots(self, slots: np.ndarray) -> np.ndarray:
+        """Flat indices into the seeds' rings (``k * capacity + slot``) of ``[K, B]`` slots."""
+        return (np.arange(len(slots))[:, None] * self.capacity + slots).ravel()
+
     def inputs(self, layout: InputLayout, slots: np.ndarray) -> np.ndarray:
-        """The inputs of learner (layout.agent, layout.t) for the episodes in ``slots``, float32
-        ``[len(slots), input_size]``, every part gathered straight into place."""
-        out = np.zeros((len(slots), layout.input_size), dtype=np.float32)
-        out[:, : layout.history_width] = layout.history_table[
-            self.histories[slots, layout.agent, layout.t]
-        ]
+        """The inputs of learner (layout.agent, layout.t) for the episodes in ``slots``
+        (``[K, B]``, one row of slots per seed), float32 ``[K, B, input_size]``, every part
+        gathered straight into place."""
+        K, B = slots.shape
+        ring = self.ring_slots(slots)
+        flat = np.zeros((K * B, layout.input_size), dtype=np.float32)
+        histories = _flat(self.histories)[ring, layout.agent, layout.t]
+        flat[:, : layout.history_width] = layout.history_table[histories]
         if layout.sigma_size:
-            self.sigmas[layout.t].gather_into(slots, out[:, layout.sigma_columns])
+            self.sigmas[layout.t].gather_into(ring, flat[:, layout.sigma_columns])
         if layout.rule_size:
-            self.rules[layout.t].gather_into(slots, out[:, layout.rule_columns])
-        return out
+            self.rules[layout.t].gather_into(ring, flat[:, layout.rule_columns])
+        return flat.reshape(K, B, layout.input_size)
 
     @property
     def nbytes(self) -> int:
@@ -262,7 +281,8 @@ class LearnerReplayBuffer(BaseBuffer):
     :param memory: the run's episode memory (``None``: a learner loaded for evaluation only).
     :param layout: the input layout of (agent, t).
     :param next_layout: the input layout of (agent, t+1), ``None`` at the last step.
-    :param seed: seeds this learner's minibatch sampling.
+    :param seeds: seeds this learner's minibatch sampling, one per seed of the memory (each
+        seed's minibatches come from its own generator).
     """
 
     def __init__(
@@ -276,12 +296,12 @@ class LearnerReplayBuffer(BaseBuffer):
         memory: EpisodeMemory | None = None,
         layout: InputLayout | None = None,
         next_layout: InputLayout | None = None,
-        seed: int | None = None,
+        seeds: Sequence[int] = (),
     ) -> None:
         capacity = buffer_size if memory is None else memory.capacity
         super().__init__(capacity, observation_space, action_space, device, n_envs=n_envs)
         self.memory, self.layout, self.next_layout = memory, layout, next_layout
-        self.rng = np.random.default_rng(seed)
+        self.rngs = [np.random.default_rng(seed) for seed in seeds]
 
     def size(self) -> int:
         return 0 if self.memory is None else self.memory.size
@@ -290,7 +310,9 @@ class LearnerReplayBuffer(BaseBuffer):
         raise NotImplementedError("transitions are written once per episode via EpisodeMemory.add")
 
     def sample(self, batch_size: int, env=None) -> ReplayBufferSamples:
-        slots = self.rng.integers(0, self.size(), size=batch_size)
+        """A minibatch of every seed, ``[K, batch_size, ...]``."""
+        size = self.size()
+        slots = np.stack([rng.integers(0, size, size=batch_size) for rng in self.rngs])
         return self._get_samples(slots)
 
     def to_torch(self, array: np.ndarray, copy: bool = True) -> th.Tensor:
@@ -298,27 +320,35 @@ class LearnerReplayBuffer(BaseBuffer):
         return super().to_torch(array, copy=False)
 
     def _get_samples(self, batch_inds: np.ndarray, env=None) -> ReplayBufferSamples:
+        """The samples of ``batch_inds`` (``[K, B]`` slots), ``[K, B, ...]``."""
         memory, layout = self.memory, self.layout
-        i, t, batch = layout.agent, layout.t, len(batch_inds)
+        i, t, shape = layout.agent, layout.t, (*batch_inds.shape, 1)
+        ring = memory.ring_slots(batch_inds)
         obs = memory.inputs(layout, batch_inds)
         if self.next_layout is None:
-            next_obs = np.zeros((batch, 1), dtype=np.float32)
-            dones = np.ones((batch, 1), dtype=np.float32)
+            next_obs = np.zeros(shape, dtype=np.float32)
+            dones = np.ones(shape, dtype=np.float32)
         else:
             next_obs = memory.inputs(self.next_layout, batch_inds)
-            dones = np.zeros((batch, 1), dtype=np.float32)
+            dones = np.zeros(shape, dtype=np.float32)
         return ReplayBufferSamples(
             observations=self.to_torch(obs),
-            actions=self.to_torch(memory.actions[batch_inds, i, t][:, None]),
+            actions=self.to_torch(_flat(memory.actions)[ring, i, t].reshape(shape)),
             next_observations=self.to_torch(next_obs),
             dones=self.to_torch(dones),
-            rewards=self.to_torch(memory.rewards[batch_inds, t][:, None]),
+            rewards=self.to_torch(_flat(memory.rewards)[ring, t].reshape(shape)),
             discounts=None,
         )
 
     def state_dict(self) -> dict:
-        """The sampler's state (the episodes are the memory's)."""
-        return {"rng": self.rng.bit_generator.state}
+        """The samplers' states (the episodes are the memory's)."""
+        return {"rngs": [rng.bit_generator.state for rng in self.rngs]}
 
     def load_state_dict(self, state: dict) -> None:
-        self.rng.bit_generator.state = state["rng"]
+        for rng, saved in zip(self.rngs, state["rngs"], strict=True):
+            rng.bit_generator.state = saved
+
+
+def _flat(array: np.ndarray) -> np.ndarray:
+    """``[K, capacity, ...]`` as ``[K * capacity, ...]`` (a view), indexed by ring slots."""
+    return array.reshape(-1, *array.shape[2:])

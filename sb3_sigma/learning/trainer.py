@@ -155,7 +155,9 @@ class Trainer:
             for i in range(n):
                 A, O = problem.n_actions[i], problem.n_observations[i]
                 current[i] = extend_aoh(current[i], actions[i, t], obs[names[i]], A, O)
-        self.memory.add(histories, actions, rewards, plan.sigmas, plan.rule_rows)
+        one_seed = [None if rows is None else [row[None] for row in rows]
+                    for rows in (plan.sigmas, plan.rule_rows)]  # fmt: skip
+        self.memory.add(histories[None], actions[None], rewards[None], *one_seed)
         self.iteration += 1
         if self.memory.size >= self.config.learning_starts:
             for i in range(n):
