@@ -9,6 +9,7 @@ from sb3_sigma.core.problems import dectiger
 from sb3_sigma.core.statistic import sigma_sequence
 from sb3_sigma.errors import ConfigError
 from sb3_sigma.learning.config import RunConfig
+from sb3_sigma.learning.dqn import NextStepDQN
 from sb3_sigma.learning.trainer import Trainer
 
 THREE_AGENTS = """agents: 3
@@ -56,14 +57,15 @@ def test_plan_sigma_is_the_exact_statistic_of_the_planned_rules(tmp_path, learne
 
     for _ in range(5):
         plan = plan_episode(
-            trainer.problem, trainer.layouts, trainer.learners, trainer.exploration, trainer.rng
+            trainer.problem, trainer.layouts, trainer.learners, trainer.exploration, [trainer.rng]
         )
-        exact = sigma_sequence(trainer.problem, plan.rules)
-        for t, row in enumerate(plan.sigmas):
-            np.testing.assert_allclose(row, exact[t].ravel(), atol=1e-7)
+        rules = plan.seed_rules(0)
+        exact = sigma_sequence(trainer.problem, rules)
+        for t, rows in enumerate(plan.sigmas):
+            np.testing.assert_allclose(rows[0], exact[t].ravel(), atol=1e-7)
         if plan.rule_rows is not None:
-            for t, row in enumerate(plan.rule_rows):
-                np.testing.assert_array_equal(row, plan.rules[t][0].ravel())
+            for t, rows in enumerate(plan.rule_rows):
+                np.testing.assert_array_equal(rows[0], rules[t][0].ravel())
 
 
 def test_lockstep_one_episode_and_one_gradient_step_per_learner(tmp_path):
@@ -178,12 +180,12 @@ def test_oh_statistic_plans_match_the_oh_tracker(tmp_path):
     trainer = Trainer(config, tmp_path)
     assert [layout.sigma_size for layout in trainer.layouts[0]] == [2, 2 * 4, 2 * 16]
     plan = plan_episode(
-        trainer.problem, trainer.layouts, trainer.learners, trainer.exploration, trainer.rng
+        trainer.problem, trainer.layouts, trainer.learners, trainer.exploration, [trainer.rng]
     )
     tracker = SigmaTracker(trainer.problem, "oh")
-    for t, row in enumerate(plan.sigmas):
-        np.testing.assert_allclose(row, tracker.sigma.ravel(), atol=1e-7)
-        tracker.step(plan.rules[t])
+    for t, rows in enumerate(plan.sigmas):
+        np.testing.assert_allclose(rows[0], tracker.sigma.ravel(), atol=1e-7)
+        tracker.step(plan.seed_rules(0)[t])
     results = trainer.train()
     assert np.isfinite(results["exact_value"])
 
@@ -191,3 +193,46 @@ def test_oh_statistic_plans_match_the_oh_tracker(tmp_path):
 def test_oh_statistic_needs_deterministic_rules():
     with pytest.raises(ConfigError, match="--statistic oh needs deterministic"):
         RunConfig(learner="sigma", exploration="individual-actions", statistic="oh").validate()
+
+
+@pytest.mark.parametrize(
+    "learner, exploration, statistic",
+    [("sigma", "individual-actions", "aoh"), ("sigma-delta", "sequenced", "aoh"),
+     ("sigma-delta", "sequenced", "oh"), ("idqn", "joint-rules", "aoh")],
+)  # fmt: skip
+def test_planning_k_seeds_at_once_is_planning_each_alone(learner, exploration, statistic):
+    """Seeds [4, 1, 9] planned together: each seed's rules, sigma and rule rows are bitwise those
+    it plans alone, from its own networks and its own generator."""
+    from sb3_sigma.learning.exploration import Exploration
+    from sb3_sigma.learning.learners import build_views, layouts_of
+    from sb3_sigma.learning.planning import plan_episode
+
+    config = small(learner=learner, exploration=exploration, statistic=statistic, epsilon=0.5)
+    problem, h = dectiger(), config.horizon
+    views = build_views(problem, config)
+    layouts = layouts_of(views)
+
+    def learners(seeds):
+        return [
+            [NextStepDQN("MlpPolicy", view, seeds=[s * 1000 + i * h + t for s in seeds],
+                         policy_kwargs={"net_arch": [4]}) for t, view in enumerate(chain)]
+            for i, chain in enumerate(views)
+        ]  # fmt: skip
+
+    seeds = [4, 1, 9]
+    exploration_ = Exploration(exploration, config.epsilon)
+    together = plan_episode(
+        problem, layouts, learners(seeds), exploration_, [np.random.default_rng(s) for s in seeds]
+    )
+    for k, seed in enumerate(seeds):
+        alone = plan_episode(
+            problem, layouts, learners([seed]), exploration_, [np.random.default_rng(seed)]
+        )
+        for t in range(h):
+            for i in range(2):
+                np.testing.assert_array_equal(together.rules[t][i][k], alone.rules[t][i][0])
+            for rows in ("sigmas", "rule_rows"):
+                if getattr(alone, rows) is not None:
+                    np.testing.assert_array_equal(
+                        getattr(together, rows)[t][k], getattr(alone, rows)[t][0]
+                    )

@@ -17,27 +17,30 @@ import torch as th
 from ..core.inputs import InputLayout
 from ..core.policy import deterministic_rule
 from ..core.problem import DecPOMDP
-from ..core.statistic import SigmaTracker
+from ..core.statistic import BatchedSigmaTracker
 from ..errors import DivergedError
 from .dqn import NextStepDQN
 from .exploration import Exploration
 
-_EMPTY = np.zeros(0, dtype=np.float32)
-
 
 @dataclass
 class Plan:
-    """One episode's decision rules and contexts.
+    """One episode's decision rules and contexts, for each of K seeds.
 
-    :param rules: ``rules[t][i]`` is agent i's rule at t, ``[n_aoh, A^i]``.
-    :param sigmas: flattened float32 sigma_t per step (``None`` unless the learners see sigma).
-    :param rule_rows: flattened float32 rules of agents 0..n-2 per step (``None`` unless
-        sigma-delta-DQN).
+    :param rules: ``rules[t][i]`` is agent i's rule at t of every seed, ``[K, n_aoh, A^i]``.
+    :param sigmas: flattened float32 sigma_t of every seed per step, ``[K, size]`` (``None``
+        unless the learners see sigma).
+    :param rule_rows: flattened float32 rules of agents 0..n-2 of every seed per step,
+        ``[K, size]`` (``None`` unless sigma-delta-DQN).
     """
 
     rules: list[list[np.ndarray]]
     sigmas: list[np.ndarray] | None
     rule_rows: list[np.ndarray] | None
+
+    def seed_rules(self, k: int) -> list[list[np.ndarray]]:
+        """Seed k's joint policy, ``rules[t][i]`` of ``[n_aoh, A^i]``."""
+        return [[rule[k] for rule in joint] for joint in self.rules]
 
 
 def plan_episode(
@@ -45,48 +48,78 @@ def plan_episode(
     layouts: Sequence[Sequence[InputLayout]],
     learners: Sequence[Sequence[NextStepDQN]],
     exploration: Exploration | None,
-    rng: np.random.Generator | None,
+    rngs: Sequence[np.random.Generator] | None,
 ) -> Plan:
-    """Reconstruct every step's joint rule from the networks and roll sigma forward.
+    """Reconstruct every step's joint rule of every seed from the networks and roll sigma
+    forward.
+
+    Each seed draws from its own generator, in the order a lone run draws: which (t, i) explore
+    first, then one random rule per exploring (t, i).
 
     :param layouts: ``layouts[i][t]``, the input layout of learner (i, t).
+    :param learners: ``learners[i][t]``, each holding the K seeds' networks.
     :param exploration: shapes the rules; ``None`` gives the greedy plan (and draws nothing).
+    :param rngs: one generator per seed (``None`` for the greedy plan).
     :raises DivergedError: a network gives a non-finite Q-value.
     """
     n, horizon = len(layouts), len(layouts[0])
+    n_seeds = learners[0][0].n_seeds
     first = layouts[0][0]
     sees_sigma, sees_rules = first.sees_sigma, first.sees_rules
-    explore = exploration.draw(horizon, n, rng) if exploration is not None else None
-    tracker = SigmaTracker(problem, first.statistic) if sees_sigma else None
+    explore = None
+    if exploration is not None:
+        explore = np.stack([exploration.draw(horizon, n, rng) for rng in rngs])
+    tracker = BatchedSigmaTracker(problem, n_seeds, first.statistic) if sees_sigma else None
     rules, sigmas, rule_rows = [], [] if sees_sigma else None, [] if sees_rules else None
+    empty = np.zeros((n_seeds, 0), dtype=np.float32)
     for t in range(horizon):
-        sigma_row = tracker.sigma.ravel().astype(np.float32) if sees_sigma else None
+        sigma_rows = tracker.sigma.reshape(n_seeds, -1).astype(np.float32) if sees_sigma else None
         joint, earlier = [], []
         for i in range(n):
             layout = layouts[i][t]
-            context = layout.context(sigma_row, np.concatenate([_EMPTY, *earlier]))
+            parts = [empty]
+            if layout.sigma_size:
+                parts.append(sigma_rows)
+            if layout.rule_size:
+                parts.append(np.concatenate(earlier, axis=1)[:, : layout.rule_size])
             q = learners[i][t].history_q_values(
-                th.from_numpy(layout.history_table), th.from_numpy(context)
+                th.from_numpy(layout.history_table), th.from_numpy(np.concatenate(parts, axis=1))
             )
-            if not bool(th.isfinite(q).all()):
-                raise DivergedError(f"agent {i} at t={t} has non-finite Q-values")
-            greedy = q.argmax(dim=1).numpy()
-            n_actions = q.shape[1]
+            finite = th.isfinite(q).flatten(1).all(dim=1).numpy()
+            if not finite.all():
+                seed = f"seed {learners[i][t].seeds[int(np.argmin(finite))]}, " * (n_seeds > 1)
+                raise DivergedError(f"{seed}agent {i} at t={t} has non-finite Q-values")
+            greedy = q.argmax(dim=2).numpy()
+            n_actions = q.shape[2]
             if exploration is None:
-                rule = deterministic_rule(greedy, n_actions)
+                rule = np.stack([deterministic_rule(g, n_actions) for g in greedy])
             else:
-                rule = exploration.rule(greedy, n_actions, bool(explore[t, i]), rng)
+                rule = np.stack(
+                    [
+                        exploration.rule(greedy[k], n_actions, bool(explore[k, t, i]), rngs[k])
+                        for k in range(n_seeds)
+                    ]
+                )
             joint.append(rule)
             if sees_rules and i < n - 1:
-                earlier.append(rule.ravel().astype(np.float32))
+                earlier.append(rule.reshape(n_seeds, -1).astype(np.float32))
         rules.append(joint)
         if sees_sigma:
-            sigmas.append(sigma_row)
+            sigmas.append(sigma_rows)
             if t + 1 < horizon:
                 tracker.step(joint)
         if sees_rules:
-            rule_rows.append(np.concatenate([_EMPTY, *earlier]))
+            rule_rows.append(np.concatenate([empty, *earlier], axis=1))
     return Plan(rules, sigmas, rule_rows)
+
+
+def greedy_policies(
+    problem: DecPOMDP,
+    layouts: Sequence[Sequence[InputLayout]],
+    learners: Sequence[Sequence[NextStepDQN]],
+) -> Plan:
+    """The greedy joint policies of the networks (no exploration), every seed's."""
+    return plan_episode(problem, layouts, learners, None, None)
 
 
 def greedy_policy(
@@ -94,5 +127,5 @@ def greedy_policy(
     layouts: Sequence[Sequence[InputLayout]],
     learners: Sequence[Sequence[NextStepDQN]],
 ) -> list[list[np.ndarray]]:
-    """The greedy joint policy of the networks (no exploration), ``rules[t][i]``."""
-    return plan_episode(problem, layouts, learners, None, None).rules
+    """The greedy joint policy of a lone run's networks (K = 1), ``rules[t][i]``."""
+    return greedy_policies(problem, layouts, learners).seed_rules(0)

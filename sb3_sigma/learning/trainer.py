@@ -136,7 +136,8 @@ class Trainer:
         :raises DivergedError: a non-finite Q-value or loss, naming the learner.
         """
         problem, h, n = self.problem, self.config.horizon, self.problem.n_agents
-        plan = plan_episode(problem, self.layouts, self.learners, self.exploration, self.rng)
+        plan = plan_episode(problem, self.layouts, self.learners, self.exploration, [self.rng])
+        rules = plan.seed_rules(0)
         self.env.reset()
         names = self.env.possible_agents
         current = np.zeros(n, dtype=np.int64)
@@ -146,7 +147,7 @@ class Trainer:
         for t in range(h):
             histories[:, t] = current
             for i in range(n):
-                actions[i, t] = sample_rows(plan.rules[t][i][current[i : i + 1]], self.rng)[0]
+                actions[i, t] = sample_rows(rules[t][i][current[i : i + 1]], self.rng)[0]
             obs, reward, *_ = self.env.step({names[i]: int(actions[i, t]) for i in range(n)})
             r = reward[names[0]]
             if self.forcing:
@@ -155,9 +156,7 @@ class Trainer:
             for i in range(n):
                 A, O = problem.n_actions[i], problem.n_observations[i]
                 current[i] = extend_aoh(current[i], actions[i, t], obs[names[i]], A, O)
-        one_seed = [None if rows is None else [row[None] for row in rows]
-                    for rows in (plan.sigmas, plan.rule_rows)]  # fmt: skip
-        self.memory.add(histories[None], actions[None], rewards[None], *one_seed)
+        self.memory.add(histories[None], actions[None], rewards[None], plan.sigmas, plan.rule_rows)
         self.iteration += 1
         if self.memory.size >= self.config.learning_starts:
             for i in range(n):
