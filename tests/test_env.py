@@ -183,3 +183,30 @@ def test_simulate_returns_of_the_optimal_dectiger_policy():
     returns = simulate_returns(dectiger(), solution.joint_policy, 20_000, rng=5)
     standard_error = returns.std(ddof=1) / np.sqrt(len(returns))
     assert abs(returns.mean() - 5.190812) < 5 * standard_error
+
+
+def test_transition_steps_k_episodes_with_the_draws_of_the_pettingzoo_env():
+    """One transition function: K seeds stepped together draw, per seed, what DecPOMDPEnv
+    draws stepping that seed's episode alone."""
+    from sb3_sigma.core.simulate import transition
+
+    problem = dectiger()
+    seeds = [3, 8, 1]
+    envs = [DecPOMDPEnv(problem, 3) for _ in seeds]
+    for env, seed in zip(envs, seeds, strict=True):
+        env.reset(seed=seed)
+    rngs = [np.random.default_rng(seed) for seed in seeds]
+    states = np.array([env.state_index for env in envs])
+    for rng in rngs:  # reset's start-state draw
+        sample_rows(problem.b0[None], rng)
+    for joint_action in (0, 4, 0):
+        actions = problem.individual_actions(joint_action)
+        steps = [env.step({"agent_0": actions[0], "agent_1": actions[1]}) for env in envs]
+        rewards, states, observations = transition(
+            problem, states, np.full(len(seeds), joint_action), rngs
+        )
+        for k, (obs, reward, *_) in enumerate(steps):
+            assert states[k] == envs[k].state_index and reward["agent_0"] == rewards[k]
+            assert problem.individual_observations(int(observations[k])) == (
+                obs["agent_0"], obs["agent_1"],
+            )  # fmt: skip

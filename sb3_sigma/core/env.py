@@ -20,7 +20,7 @@ from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
 from .problem import DecPOMDP
-from .simulate import sample_rows
+from .simulate import sample_rows, transition
 
 
 def agent_names(n_agents: int) -> list[str]:
@@ -105,11 +105,15 @@ class DecPOMDPEnv(ParallelEnv):
             raise RuntimeError("the episode is over: call reset() before step()")
         individual_actions = [self._checked_action(agent, actions) for agent in self.agents]
         joint_action = self.problem.joint_action(individual_actions)
-        problem, rng, s = self.problem, self.np_random, self.state_index
-        reward = float(problem.R[s, joint_action])
-        next_state = int(sample_rows(problem.T[s, joint_action][None, :], rng)[0])
-        joint_observation = int(sample_rows(problem.O[joint_action, next_state][None, :], rng)[0])
-        self.state_index, self.t = next_state, self.t + 1
+        problem = self.problem
+        reward, next_state, joint_observation = (
+            x[0]
+            for x in transition(
+                problem, np.array([self.state_index]), np.array([joint_action]), [self.np_random]
+            )
+        )
+        reward, joint_observation = float(reward), int(joint_observation)
+        self.state_index, self.t = int(next_state), self.t + 1
 
         agents = self.agents
         individual = problem.individual_observations(joint_observation)

@@ -78,6 +78,27 @@ def _inverse_cdf(cdf: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
     return (cdf <= threshold[..., None]).sum(axis=-1, dtype=np.int64)
 
 
+def transition(
+    problem: DecPOMDP,
+    states: np.ndarray,
+    joint_actions: np.ndarray,
+    rngs: Sequence[np.random.Generator],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One step of K episodes, one per seed (SPEC section 1): the team reward ``R[s, ja]``, then
+    ``s' ~ T[s, ja, :]`` and ``jo ~ O[ja, s', :]``, seed k drawing one uniform for each from
+    ``rngs[k]``, in that order (what :class:`~sb3_sigma.core.env.DecPOMDPEnv` draws per step).
+
+    :param states: int ``[K]`` hidden states.
+    :param joint_actions: int ``[K]`` joint actions.
+    :param rngs: K generators, one per seed.
+    :return: rewards float64 ``[K]``, next states and joint observations, int64 ``[K]``.
+    """
+    rewards = problem.R[states, joint_actions]
+    next_states = sample_rows_batch(problem.T[states, joint_actions], rngs)
+    joint_observations = sample_rows_batch(problem.O[joint_actions, next_states], rngs)
+    return rewards, next_states, joint_observations
+
+
 def simulate_returns(
     problem: DecPOMDP,
     joint_policy: Sequence[Sequence[np.ndarray]],

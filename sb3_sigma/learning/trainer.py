@@ -6,7 +6,9 @@ One iteration (SPEC section 3, thesis Alg. 4, DESIGN "the data's path"):
    network in one batched forward pass over all its histories (Alg. 2), shaped by the exploration
    strategy; sigma_{t+1} follows from sigma_t and the joint rule (Eq. 3.1.15)
    (:mod:`sb3_sigma.learning.planning`).
-2. **Simulate.** The agents act by their planned rules in the PettingZoo simulator.
+2. **Simulate.** The agents act by their planned rules; the episode is stepped by
+   :func:`~sb3_sigma.core.simulate.transition`, the dynamics (and draws) of the PettingZoo
+   :class:`~sb3_sigma.core.env.DecPOMDPEnv`.
 3. **Store.** The episode goes once into the shared
    :class:`~sb3_sigma.learning.replay.EpisodeMemory`.
 4. **Learn.** Once the memory holds ``learning_starts`` episodes every learner takes one gradient
@@ -29,13 +31,13 @@ from pathlib import Path
 
 import numpy as np
 import torch as th
+from gymnasium.utils import seeding
 
-from ..core.env import DecPOMDPEnv
 from ..core.evaluation import evaluate_policy, known_optimum
 from ..core.forcing import parse_forced_policy, reachable_follows
 from ..core.histories import extend_aoh
 from ..core.problems import load_problem
-from ..core.simulate import sample_rows
+from ..core.simulate import sample_rows, transition
 from ..errors import ConfigError, DivergedError, RunError
 from .config import RunConfig, flag, is_thesis_budget
 from .exploration import Exploration
@@ -77,8 +79,10 @@ class Trainer:
         self.learners = build_learners(self.views, config, self.memory)
         self.exploration = Exploration(config.exploration, config.epsilon)
         self.rng = np.random.default_rng(config.seed)
-        self.env = DecPOMDPEnv(problem, h)
-        self.env.reset(seed=config.seed)
+        # The simulator's generator as PettingZoo's DecPOMDPEnv.reset(seed=seed) leaves it (it
+        # draws a start state), so that runs keep the numbers of the trainer that stepped it.
+        self.env_rng = seeding.np_random(config.seed)[0]
+        sample_rows(problem.b0[None], self.env_rng)
         self.optimum = known_optimum(problem, h)
         self.iteration = 0
         self.force_ended_at: int | None = None if self.forced else 0
@@ -138,8 +142,7 @@ class Trainer:
         problem, h, n = self.problem, self.config.horizon, self.problem.n_agents
         plan = plan_episode(problem, self.layouts, self.learners, self.exploration, [self.rng])
         rules = plan.seed_rules(0)
-        self.env.reset()
-        names = self.env.possible_agents
+        state = sample_rows(problem.b0[None], self.env_rng)
         current = np.zeros(n, dtype=np.int64)
         histories = np.zeros((n, h), dtype=np.int64)
         actions = np.zeros((n, h), dtype=np.int64)
@@ -148,14 +151,18 @@ class Trainer:
             histories[:, t] = current
             for i in range(n):
                 actions[i, t] = sample_rows(rules[t][i][current[i : i + 1]], self.rng)[0]
-            obs, reward, *_ = self.env.step({names[i]: int(actions[i, t]) for i in range(n)})
-            r = reward[names[0]]
+            joint_action = problem.joint_action(actions[:, t])
+            reward, state, joint_observation = transition(
+                problem, state, np.array([joint_action]), [self.env_rng]
+            )
+            r = float(reward[0])
             if self.forcing:
-                r = 0.0 if problem.joint_action(actions[:, t]) == self.forced[t] else -10.0
+                r = 0.0 if joint_action == self.forced[t] else -10.0
             rewards[t] = r * self.config.reward_scale
+            obs = problem.individual_observations(int(joint_observation[0]))
             for i in range(n):
                 A, O = problem.n_actions[i], problem.n_observations[i]
-                current[i] = extend_aoh(current[i], actions[i, t], obs[names[i]], A, O)
+                current[i] = extend_aoh(current[i], actions[i, t], obs[i], A, O)
         self.memory.add(histories[None], actions[None], rewards[None], plan.sigmas, plan.rule_rows)
         self.iteration += 1
         if self.memory.size >= self.config.learning_starts:
@@ -301,7 +308,7 @@ class Trainer:
             "learners": [[learner.state_dict() for learner in chain] for chain in self.learners],
             "memory": self.memory.state_dict(),
             "rng": self.rng.bit_generator.state,
-            "env": self.env.state_dict(),
+            "env_rng": self.env_rng.bit_generator.state,
             "torch_rng": th.get_rng_state(),
             "loss_sums": self.loss_sums,
             "loss_counts": self.loss_counts,
@@ -317,7 +324,7 @@ class Trainer:
                 learner.load_state_dict(saved)
         self.memory.load_state_dict(state["memory"])
         self.rng.bit_generator.state = state["rng"]
-        self.env.load_state_dict(state["env"])
+        self.env_rng.bit_generator.state = state["env_rng"]
         th.set_rng_state(state["torch_rng"])
         self.loss_sums = state["loss_sums"]
         self.loss_counts = state["loss_counts"]
