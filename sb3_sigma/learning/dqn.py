@@ -40,7 +40,6 @@ from .config import LOSSES
 from .replay import LearnerReplayBuffer
 from .seed_batch import (
     SeedBatchedDQNPolicy,
-    SeedBatchedQNetwork,
     seed_optimizer_state,
     stacked_optimizer_state,
 )
@@ -134,11 +133,9 @@ class NextStepDQN(DQN):
 
     def q_values(self, observations: th.Tensor, target: bool = False) -> th.Tensor:
         """Q-values of every seed, ``[K, B, in] -> [K, B, A]``, of the online network or (with
-        ``target``) of the target network."""
-        network = self.q_net_target if target else self.q_net
-        if self.seed_batched:
-            return network(observations)
-        return network(observations[0]).unsqueeze(0)  # SB3's QNetwork: K = 1
+        ``target``) of the target network. (An exported seed, :meth:`export_seed`, is for
+        saving: load its zip with :meth:`load` to train or plan with it.)"""
+        return (self.q_net_target if target else self.q_net)(observations)
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         """``gradient_steps`` steps of the next-timestep TD loss (Eq. 4.2.1) for every seed.
@@ -179,7 +176,7 @@ class NextStepDQN(DQN):
             self.policy.optimizer.zero_grad()
             loss.backward()
             if math.isfinite(self.max_grad_norm):
-                self._clip_gradients()
+                clip_grad_norm_per_seed_(self.policy.q_net.parameters(), self.max_grad_norm)
             self.policy.optimizer.step()
             losses.append(per_seed)
         self._n_updates += gradient_steps
@@ -190,12 +187,6 @@ class NextStepDQN(DQN):
         else:
             self.last_losses = th.stack(losses).numpy().mean(axis=0, dtype=np.float64)
         self.last_loss = float(self.last_losses[0] if n_seeds == 1 else self.last_losses.mean())
-
-    def _clip_gradients(self) -> None:
-        if self.seed_batched:
-            clip_grad_norm_per_seed_(self.policy.q_net.parameters(), self.max_grad_norm)
-        else:
-            th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
 
     @th.no_grad()
     def history_q_values(self, history_features: th.Tensor, context: th.Tensor) -> th.Tensor:
@@ -212,20 +203,10 @@ class NextStepDQN(DQN):
             context when K = 1 (a lone learner).
         """
         network = self.q_net
-        if isinstance(network, SeedBatchedQNetwork):
-            if context.dim() == 2:
-                return network.history_q_values(history_features, context)
-            q = network.history_q_values(history_features, context.expand(network.n_seeds, -1))
-            return q[0] if network.n_seeds == 1 else q
-        layers = network.q_net  # SB3's QNetwork (an exported seed): K = 1
-        first = layers[0]
-        d = history_features.shape[1]
-        hidden = history_features @ first.weight[:, :d].T + (
-            first.weight[:, d:] @ context.reshape(-1) + first.bias
-        )
-        for layer in layers[1:]:
-            hidden = layer(hidden)
-        return hidden if context.dim() == 1 else hidden.unsqueeze(0)
+        if context.dim() == 2:
+            return network.history_q_values(history_features, context)
+        q = network.history_q_values(history_features, context.expand(network.n_seeds, -1))
+        return q[0] if network.n_seeds == 1 else q
 
     def sync_target(self) -> None:
         """Copy the online network into the target network (every seed)."""
