@@ -22,11 +22,19 @@ OPTIMAL_TOLERANCE = 1e-4
 OPTIMUM_MAX_POLICIES = 5_000
 
 
+def published_optimum(problem: DecPOMDP, horizon: int) -> float | None:
+    """The published optimal value (the built-in, undiscounted Dec-Tiger), else ``None``."""
+    builtin_dectiger = problem.name == "dectiger" and problem.source == "built-in"
+    if builtin_dectiger and problem.discount == 1.0:
+        return DECTIGER_OPTIMUM.get(horizon)
+    return None
+
+
 def known_optimum(problem: DecPOMDP, horizon: int) -> float | None:
     """The optimal value when it is published (built-in Dec-Tiger) or cheap to compute."""
-    builtin_dectiger = problem.name == "dectiger" and problem.source == "built-in"
-    if builtin_dectiger and problem.discount == 1.0 and horizon in DECTIGER_OPTIMUM:
-        return DECTIGER_OPTIMUM[horizon]
+    published = published_optimum(problem, horizon)
+    if published is not None:
+        return published
     try:
         return solve(problem, horizon, max_policies=OPTIMUM_MAX_POLICIES).value
     except EnumerationTooLarge:

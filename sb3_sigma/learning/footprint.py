@@ -60,9 +60,12 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+from ..core.evaluation import OPTIMUM_MAX_POLICIES, published_optimum
 from ..core.histories import n_aoh
 from ..core.inputs import history_width, input_size, rules_size, sigma_size
 from ..core.machine import available_memory
+from ..core.solve import CHUNK_ENTRIES
+from ..core.statistic import BLOCK_TRANSITION_LIMIT
 from ..errors import TooLargeError
 
 F32 = 4
@@ -95,22 +98,13 @@ ROW_OVERHEAD_BYTES = 800
 DISTINCT_FRACTION = {"individual-actions": 10, "deterministic": 4}
 DISTINCT_FLOOR = 1_024
 
-#: The solver's chunk bound (``solve.CHUNK_ENTRIES``) and how many float64 arrays of a chunk's
-#: largest size it holds at once, in halves (its rewards, Q-values and maxima, or the
-#: transition-weighted einsum; measured with tracemalloc: 1.3 to 2.3 of them).
-CHUNK_ENTRIES = 1 << 23
+#: How many float64 arrays of a chunk's largest size (the solver's chunks hold at most
+#: ``solve.CHUNK_ENTRIES``) the solver holds at once, in halves (its rewards, Q-values and
+#: maxima, or the transition-weighted einsum; measured with tracemalloc: 1.3 to 2.3 of them).
 CHUNK_HALF_ARRAYS = 5
-
-#: The trainer asks the solver for the optimum when it needs at most this many policies
-#: (``trainer.known_optimum``), except for the built-in Dec-Tiger at these horizons (published).
-TRAINER_SOLVE_POLICIES = 5_000
-PUBLISHED_DECTIGER_HORIZONS = (1, 2, 3, 4, 5)
 
 #: Episodes simulated by the final evaluation (``--final-eval-episodes``, the thesis's 10,000).
 SIMULATED_EPISODES = 10_000
-
-#: ``statistic.BLOCK_TRANSITION_LIMIT``: the largest block transition the sigma update caches.
-BLOCK_TRANSITION_LIMIT = 1 << 22
 
 
 _DETERMINISTIC = ("individual-rules", "joint-rules", "sequenced")
@@ -335,13 +329,9 @@ def _exact_evaluation(problem, horizon: int) -> int:
 
 
 def _trainer_solves(problem, horizon: int) -> bool:
-    published = (
-        getattr(problem, "name", None) == "dectiger"
-        and getattr(problem, "source", None) == "built-in"
-        and getattr(problem, "discount", None) == 1.0
-        and horizon in PUBLISHED_DECTIGER_HORIZONS
-    )
-    return not published and _count_policies(problem, horizon, TRAINER_SOLVE_POLICIES) is not None
+    """Whether the trainer computes the optimum (``evaluation.known_optimum``)."""
+    published = published_optimum(problem, horizon) is not None
+    return not published and _count_policies(problem, horizon, OPTIMUM_MAX_POLICIES) is not None
 
 
 def _evaluation(problem, config) -> int:
@@ -350,7 +340,7 @@ def _evaluation(problem, config) -> int:
     if getattr(config, "force_policy", None):  # reachable_follows rolls sigma on to sigma_h
         total = max(total, F64 * (sum(sigma_size(problem, t, "aoh") for t in range(h + 1))))
     if _trainer_solves(problem, h):
-        total = max(total, _enumeration(problem, h, TRAINER_SOLVE_POLICIES))
+        total = max(total, _enumeration(problem, h, OPTIMUM_MAX_POLICIES))
     return total
 
 
