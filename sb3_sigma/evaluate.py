@@ -35,25 +35,11 @@ def build_parser(prog: str = PROG) -> ArgumentParser:
     return p
 
 
-def check_evaluation_size(max_memory: float | None):
-    """A size check for :func:`~sb3_sigma.learning.runs.load_run`: refuse an evaluation that
-    would not fit in memory, before the models are loaded."""
-
-    def check(problem, config) -> None:
-        from .learning.footprint import check_memory, evaluation_footprint
-
-        limit = None if max_memory is None else int(max_memory * 1e9)
-        fixes = "evaluate on a machine with more memory, or raise --max-memory"
-        check_memory(evaluation_footprint(problem, config), limit, "this evaluation", fixes)
-
-    return check
-
-
 def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
     args = build_parser(prog).parse_args(argv)
     from .learning.learners import load_run  # here, so that --help and flag errors stay light
 
-    run = load_run(args.run_dir, check_size=check_evaluation_size(args.max_memory))
+    run = load_run(args.run_dir, max_memory=args.max_memory)
     problem, horizon = run.problem, run.config.horizon
     policy = run.greedy_policy()
     optimum = known_optimum(problem, horizon)

@@ -473,3 +473,14 @@ def check_run_size(problem, config, what: str = "this run") -> None:
     """
     limit = None if config.max_memory is None else int(config.max_memory * 1e9)
     check_memory(run_footprint(problem, config), limit, what, RUN_FIXES)
+
+
+def check_evaluation_size(problem, config, max_memory: float | None = None) -> None:
+    """Refuse, before any model is loaded, an evaluation of a run made with ``config`` that
+    would not fit in memory (``max_memory`` GB, or what is available).
+
+    :raises TooLargeError: one line with the estimate and the ways out.
+    """
+    limit = None if max_memory is None else int(max_memory * 1e9)
+    fixes = "evaluate on a machine with more memory, or raise --max-memory"
+    check_memory(evaluation_footprint(problem, config), limit, "this evaluation", fixes)

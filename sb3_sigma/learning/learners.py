@@ -20,6 +20,7 @@ from ..core.problems import load_problem
 from ..errors import RunError
 from .config import RunConfig
 from .dqn import NextStepDQN, link_successors
+from .footprint import check_evaluation_size
 from .planning import greedy_policy
 from .replay import EpisodeMemory
 from .runs import RunFolder
@@ -147,17 +148,17 @@ class SavedRun:
         return greedy_policy(self.problem, layouts_of(self.views), self.learners)
 
 
-def load_run(run_dir: str | Path, check_size=None) -> SavedRun:
-    """Load the learners of a run folder.
+def load_run(run_dir: str | Path, max_memory: float | None = None) -> SavedRun:
+    """Load the learners of a run folder, after checking that they and an exact evaluation fit
+    in memory.
 
-    :param check_size: called with the problem and config before anything large is built
-        (e.g. a memory check); it raises to refuse.
+    :param max_memory: GB the evaluation may use (default: the memory available).
     :raises RunError: the folder, its config or a model is missing or does not fit.
+    :raises TooLargeError: evaluating the run would need more memory than allowed.
     """
     folder = RunFolder(Path(run_dir))
     config = folder.read_config()
     problem = load_problem(config.problem, config.discount)
-    if check_size is not None:
-        check_size(problem, config)
+    check_evaluation_size(problem, config, max_memory)
     views = build_views(problem, config)
     return SavedRun(config, problem, views, load_learners(folder, views))
