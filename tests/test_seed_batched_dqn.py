@@ -1,7 +1,7 @@
 """K seeds in one learner: each seed exactly as if alone, exported as a standard SB3 zip.
 
 The benchmark of one TD step at K = 1, 10, 50 (not a test) is
-``python -m sb3_sigma.learning.seed_batch``.
+``python benchmarks/td_step.py``.
 """
 
 from __future__ import annotations
