@@ -44,8 +44,6 @@ VALID_COMBINATIONS = {
 #: timesteps keep 100 (our choice: the thesis only trains h = 3).
 LARGE_HIDDEN = (0, 10, 100)
 
-KINDS = ("int", "float", "str", "ints", "names", "switch")
-
 
 @dataclass(frozen=True)
 class Setting:
