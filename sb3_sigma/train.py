@@ -6,8 +6,9 @@
 generated from :class:`~sb3_sigma.learning.config.RunConfig`; the defaults are the thesis's
 settings (SPEC section 3). Writes ``<log-dir>/<name>/`` (:mod:`sb3_sigma.learning.runs`):
 config.json, command.txt, TensorBoard events (tb/), one SB3 zip per (agent, timestep) (models/),
-checkpoint.pt when --checkpoint-interval is set, and results.json. ``--resume RUN_DIR`` continues
-a run from its last checkpoint.
+checkpoint.pt when --checkpoint-interval is set, and results.json. ``--seeds 0-49`` trains 50
+seeds in one process, each into its own run folder (plus a batch folder holding the batch's
+checkpoint). ``--resume RUN_DIR`` continues a run, or a batch, from its last checkpoint.
 """
 
 from __future__ import annotations
@@ -29,17 +30,31 @@ def build_parser(prog: str = PROG) -> ArgumentParser:
     parser = ArgumentParser(prog=prog, description=__doc__.split("\n")[0])
     run_config.add_arguments(parser)
     parser.add_argument(
-        "--resume", metavar="RUN_DIR", default=None, help="continue RUN_DIR from its checkpoint"
-    )
+        "--seeds", metavar="SEEDS", default=None,
+        help="train these seeds at once, each into its own run folder: a range 0-49, a list "
+        "0,3,7 or both (instead of --seed)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--resume", metavar="RUN_DIR", default=None,
+        help="continue RUN_DIR (a run folder, or the batch folder of --seeds) from its checkpoint",
+    )  # fmt: skip
     return parser
 
 
 def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser(prog).parse_args(argv)
+    seeds = None
     if args.resume is None:  # refuse what cannot run before torch is even imported
         config = run_config.from_namespace(args)
-        check_run_size(load_problem(config.problem, config.discount), config)
+        if args.seeds is not None:
+            if any(a == "--seed" or a.startswith("--seed=") for a in argv):
+                raise ConfigError("--seed and --seeds cannot go together; give one of them")
+            seeds = run_config.parse_seeds(args.seeds)
+            config.seed = seeds[0]
+        n_seeds = 1 if seeds is None else len(seeds)
+        problem = load_problem(config.problem, config.discount)
+        check_run_size(problem, config, n_seeds=n_seeds)
     from .learning.trainer import Trainer  # here, so that --help and flag errors stay light
 
     if args.resume is not None:
@@ -52,15 +67,33 @@ def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
         trainer = Trainer.resume(args.resume)
         trainer.config.progress = args.progress
     else:
-        trainer = Trainer.create(config, [*prog.split(), *argv])
+        trainer = Trainer.create(config, [*prog.split(), *argv], seeds)
     results = trainer.train()
-    print(json.dumps(results, indent=2))
-    print(
-        f"{trainer.folder.path}: final mean reward {results['mean_reward']:.3f} over "
-        f"{results['final_episodes']} episodes, exact value {results['exact_value']:.4f}, "
-        f"optimal {results['optimal']}, equilibrium {results['equilibrium']}"
-    )
+    if trainer.n_seeds == 1:
+        (result,) = results
+        print(json.dumps(result, indent=2))
+    for run, result in zip(trainer.runs, results, strict=True):
+        print(
+            f"{run.path}: final mean reward {result['mean_reward']:.3f} over "
+            f"{result['final_episodes']} episodes, exact value {result['exact_value']:.4f}, "
+            f"optimal {result['optimal']}, equilibrium {result['equilibrium']}"
+        )
+    if trainer.n_seeds > 1:
+        print(batch_summary(trainer.folder.path, results))
     return 0
+
+
+def batch_summary(folder, results: Sequence[dict]) -> str:
+    """One line about a batch's seeds: how many are optimal, the best and worst exact values."""
+    exact = [result["exact_value"] for result in results]
+    optimal = sum(bool(result["optimal"]) for result in results)
+    known = results[0]["optimum"] is not None
+    return (
+        f"{folder}: {len(results)} seeds, "
+        + (f"{optimal} optimal, " if known else "")
+        + f"exact value best {max(exact):.4f}, worst {min(exact):.4f}, mean "
+        f"{sum(exact) / len(exact):.4f}"
+    )
 
 
 def console_main() -> int:

@@ -19,7 +19,7 @@ def test_individual_actions_never_replace_the_rule():
     exploration = Exploration("individual-actions", 0.5)
     rng = np.random.default_rng(0)
     assert not exploration.draw(3, 2, rng).any()
-    rule = exploration.rule(np.array([1, 1, 0]), 3, False, rng)
+    rule = exploration.rules(np.array([[1, 1, 0]]), 3, np.array([False]), [rng])[0]
     assert rule.min() == pytest.approx(0.5 / 3)
 
 
@@ -46,15 +46,31 @@ def test_random_rules_are_deterministic_and_cover_actions():
     exploration = Exploration("individual-rules", 1.0)
     rng = np.random.default_rng(2)
     greedy = np.zeros(216, dtype=np.int64)
-    rule = exploration.rule(greedy, 3, True, rng)
+    rule = exploration.rules(greedy[None], 3, np.array([True]), [rng])[0]
     assert set(np.unique(rule)) == {0.0, 1.0}
     np.testing.assert_array_equal(rule.sum(axis=1), 1.0)
     assert set(rule.argmax(axis=1)) == {0, 1, 2}
     np.testing.assert_array_equal(
-        exploration.rule(greedy, 3, False, rng), deterministic_rule(greedy, 3)
+        exploration.rules(greedy[None], 3, np.array([False]), [rng])[0],
+        deterministic_rule(greedy, 3),
     )
 
 
 def test_zero_epsilon_is_greedy():
     exploration = Exploration("joint-rules", 0.0)
     assert not exploration.draw(3, 2, np.random.default_rng(0)).any()
+
+
+@pytest.mark.parametrize("strategy", ["individual-actions", "individual-rules", "sequenced"])
+def test_rules_of_a_batch_are_each_seeds_own(strategy):
+    """Seed k's rule and draws in a batch are exactly those it makes alone."""
+    exploration = Exploration(strategy, 0.5)
+    greedy = np.random.default_rng(3).integers(0, 3, size=(4, 36))
+    explore = np.array([True, False, True, True])
+    together = exploration.rules(greedy, 3, explore, [np.random.default_rng(s) for s in range(4)])
+    for k in range(4):
+        rng = np.random.default_rng(k)
+        alone = exploration.rules(greedy[k : k + 1], 3, explore[k : k + 1], [rng])
+        np.testing.assert_array_equal(together[k], alone[0])
+        if strategy != "individual-actions":
+            assert (together[k].argmax(axis=1) == greedy[k]).all() != explore[k]

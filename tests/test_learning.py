@@ -19,8 +19,8 @@ def test_sigma_delta_dqn_reaches_the_exact_optimum(tmp_path):
     )  # fmt: skip
     trainer = Trainer(config, tmp_path)
     trainer.train()
-    first = [h for h in trainer.history if h["optimal"]]
-    assert first, [round(h["exact_value"], 3) for h in trainer.history]
+    first = [h for h in trainer.history[0] if h["optimal"]]
+    assert first, [round(h["exact_value"], 3) for h in trainer.history[0]]
     assert first[0]["exact_value"] == pytest.approx(5.190812, abs=1e-6)
     assert first[0]["equilibrium"]
-    assert trainer.history[0]["exact_value"] < 0  # it did not start there
+    assert trainer.history[0][0]["exact_value"] < 0  # it did not start there

@@ -57,7 +57,7 @@ def test_plan_sigma_is_the_exact_statistic_of_the_planned_rules(tmp_path, learne
 
     for _ in range(5):
         plan = plan_episode(
-            trainer.problem, trainer.layouts, trainer.learners, trainer.exploration, [trainer.rng]
+            trainer.problem, trainer.layouts, trainer.learners, trainer.exploration, trainer.rngs
         )
         rules = plan.seed_rules(0)
         exact = sigma_sequence(trainer.problem, rules)
@@ -130,7 +130,7 @@ def test_three_agents_any_problem_file(tmp_path):
         2 + 2,
         8 + 8,
     ]  # agent 2 sees agents 0, 1
-    results = trainer.train()
+    (results,) = trainer.train()
     assert results["optimal"] is not None and np.isfinite(results["exact_value"])
 
 
@@ -150,7 +150,7 @@ def test_forcing_phase_reaches_the_forced_policy_then_learns(tmp_path):
         force_max_iterations=3_000, learning_rate=0.01, seed=2,
     )  # fmt: skip
     trainer = Trainer(config, tmp_path)
-    results = trainer.train()
+    (results,) = trainer.train()
     assert trainer.force_reached
     assert results["force_phase_iterations"] == trainer.force_ended_at < 3_000
     assert results["iterations"] == trainer.force_ended_at + 20
@@ -180,13 +180,13 @@ def test_oh_statistic_plans_match_the_oh_tracker(tmp_path):
     trainer = Trainer(config, tmp_path)
     assert [layout.sigma_size for layout in trainer.layouts[0]] == [2, 2 * 4, 2 * 16]
     plan = plan_episode(
-        trainer.problem, trainer.layouts, trainer.learners, trainer.exploration, [trainer.rng]
+        trainer.problem, trainer.layouts, trainer.learners, trainer.exploration, trainer.rngs
     )
     tracker = SigmaTracker(trainer.problem, "oh")
     for t, rows in enumerate(plan.sigmas):
         np.testing.assert_allclose(rows[0], tracker.sigma.ravel(), atol=1e-7)
         tracker.step(plan.seed_rules(0)[t])
-    results = trainer.train()
+    (results,) = trainer.train()
     assert np.isfinite(results["exact_value"])
 
 

@@ -44,10 +44,11 @@ class BestResponse:
 
 
 def deterministic_rule(actions: np.ndarray, n_actions: int) -> np.ndarray:
-    """One-hot rule ``[n_aoh, A]`` (float64) taking ``actions[aoh]`` after each AOH."""
+    """One-hot rule ``[..., n_aoh, A]`` (float64) taking ``actions[..., aoh]`` after each AOH
+    (``[n_aoh]`` actions give one rule, ``[K, n_aoh]`` the rules of K seeds)."""
     actions = np.asarray(actions, dtype=np.int64)
-    rule = np.zeros((actions.size, n_actions))
-    rule[np.arange(actions.size), actions] = 1.0
+    rule = np.zeros((*actions.shape, n_actions))
+    np.put_along_axis(rule, actions[..., None], 1.0, axis=-1)
     return rule
 
 

@@ -17,6 +17,8 @@ import argparse
 import dataclasses
 import json
 import math
+import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -147,6 +149,8 @@ class RunConfig:
         "memory available)", "float", above=0.0, optional=True,
     )  # fmt: skip
     torch_threads: int = _setting(1, "threads torch may use", "int", minimum=1, managed=True)
+    device: str = _setting("cpu", "torch device of the networks: cpu, or cuda (cuda:N) where "
+                           "torch sees a GPU", "str")  # fmt: skip
     log_dir: str = _setting("runs", "folder of run folders", "str", managed=True)
     name: str | None = _setting(None, "run folder name (default: from the settings and seed)",
                                 "str", optional=True, managed=True)  # fmt: skip
@@ -173,6 +177,8 @@ class RunConfig:
                 f"with --learner sigma or sigma-delta and --exploration "
                 f"{', '.join(DETERMINISTIC_EXPLORATIONS)}"
             )
+        if self.device != "cpu" and not re.fullmatch(r"cuda(:\d+)?", self.device):
+            raise ConfigError(f"--device {self.device!r} is not cpu, cuda or cuda:N")
         if self.learning_starts < self.batch_size:
             raise ConfigError("--learning-starts must be at least --batch-size")
         if self.learning_starts > self.buffer_size:
@@ -209,6 +215,17 @@ class RunConfig:
         return (
             f"{problem}-h{self.horizon}-{self.learner}-{self.exploration}-{self.net}-s{self.seed}"
         )
+
+    def seed_config(self, seed: int) -> RunConfig:
+        """The config of seed ``seed`` of a batch (``train.py --seeds``): this one with its seed
+        and, when a ``--name`` is given, the name ``<name>-s<seed>``."""
+        name = None if self.name is None else f"{self.name}-s{seed}"
+        return dataclasses.replace(self, seed=int(seed), name=name)
+
+    def batch_name(self, seeds: Sequence[int]) -> str:
+        """The folder name of a batch of seeds: ``<name or settings>-seeds<seeds>``."""
+        base = self.name or self.run_name().removesuffix(f"-s{self.seed}")
+        return f"{base}-seeds{seeds_label(seeds)}"
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -424,3 +441,37 @@ def to_arguments(settings: dict[str, Any]) -> list[str]:
             continue
         arguments += [flag(name), value_text(name, value)]
     return arguments
+
+
+#: The most seeds one process trains (``--seeds``).
+MAX_SEEDS = 1_000
+
+
+def parse_seeds(text: str) -> list[int]:
+    """The seeds of ``--seeds``: a range ``0-49``, a list ``0,3,7`` or both ``0-4,10``.
+
+    :raises ConfigError: not such a list, a repeated seed, or more than :data:`MAX_SEEDS`.
+    """
+    seeds: list[int] = []
+    for part in text.split(","):
+        first, _, last = part.strip().partition("-")
+        if not first.isdigit() or (last and not last.isdigit()) or int(last or first) < int(first):
+            raise ConfigError(
+                f"--seeds {text!r} is not a list of seeds; give a range like 0-49, a list like "
+                "0,3,7, or both (0-4,10)"
+            )
+        seeds += range(int(first), int(last or first) + 1)
+        if len(seeds) > MAX_SEEDS:
+            raise ConfigError(f"--seeds {text!r} names more than {MAX_SEEDS} seeds; split them")
+    repeated = sorted({seed for seed in seeds if seeds.count(seed) > 1})
+    if repeated:
+        raise ConfigError(f"--seeds {text!r} names seed {repeated[0]} twice; name each once")
+    return seeds
+
+
+def seeds_label(seeds: Sequence[int]) -> str:
+    """Seeds as in a folder name: ``0-49`` for a range, else ``0_3_7``."""
+    seeds = list(seeds)
+    if len(seeds) > 1 and seeds == list(range(seeds[0], seeds[0] + len(seeds))):
+        return f"{seeds[0]}-{seeds[-1]}"
+    return "_".join(str(seed) for seed in seeds)

@@ -4,11 +4,14 @@ A strategy acts in two stages, both at the start of a trajectory (the thesis's a
 is exact for every strategy here, since nothing a plan depends on changes during an episode):
 
 1. :meth:`Exploration.draw` decides which (timestep, agent) pairs explore;
-2. :meth:`Exploration.rule` turns the greedy actions of one agent at one timestep (one per
-   action-observation history) into its decision rule, an array ``[n_aoh, n_actions]``.
+2. :meth:`Exploration.rules` turns the greedy actions of one agent at one timestep (one per
+   action-observation history) into its decision rule, an array ``[n_aoh, n_actions]``, for
+   K seeds at once.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -18,10 +21,9 @@ STRATEGIES = ("individual-actions", "individual-rules", "joint-rules", "sequence
 
 
 def epsilon_soft_rule(greedy: np.ndarray, n_actions: int, epsilon: float) -> np.ndarray:
-    """Epsilon-greedy as a stochastic rule (thesis Alg. 5, Eq. 6.4.1)."""
-    rule = np.full((len(greedy), n_actions), epsilon / n_actions)
-    rule[np.arange(len(greedy)), greedy] += 1.0 - epsilon
-    return rule
+    """Epsilon-greedy as a stochastic rule (thesis Alg. 5, Eq. 6.4.1): ``[..., n_aoh, A]`` for
+    greedy actions ``[..., n_aoh]``."""
+    return epsilon / n_actions + (1.0 - epsilon) * deterministic_rule(greedy, n_actions)
 
 
 class Exploration:
@@ -51,18 +53,28 @@ class Exploration:
             return np.repeat(coins[:, None], n_agents, axis=1)
         return rng.random((horizon, n_agents)) < self.epsilon
 
-    def rule(
-        self, greedy: np.ndarray, n_actions: int, explore: bool, rng: np.random.Generator
+    def rules(
+        self,
+        greedy: np.ndarray,
+        n_actions: int,
+        explore: np.ndarray,
+        rngs: Sequence[np.random.Generator],
     ) -> np.ndarray:
-        """The decision rule of one agent at one step.
+        """The decision rules of one agent at one step, for K seeds at once.
 
-        :param greedy: greedy action per history, ``int [n_aoh]``.
+        :param greedy: greedy action per history of every seed, ``int [K, n_aoh]``.
         :param n_actions: the agent's number of actions.
-        :param explore: whether :meth:`draw` chose a random rule for this (step, agent).
-        :param rng: draws the random rule.
+        :param explore: whether :meth:`draw` chose a random rule for this (step, agent), per
+            seed, ``bool [K]``.
+        :param rngs: one generator per seed; an exploring seed draws its random rule from its
+            own generator (one ``integers`` draw of ``n_aoh`` actions), no other seed draws.
+        :return: ``float64 [K, n_aoh, n_actions]``.
         """
         if self.strategy == "individual-actions":
             return epsilon_soft_rule(greedy, n_actions, self.epsilon)
-        if explore:
-            return deterministic_rule(rng.integers(0, n_actions, size=len(greedy)), n_actions)
-        return deterministic_rule(greedy, n_actions)
+        actions = greedy
+        if explore.any():
+            actions = np.array(greedy, dtype=np.int64)
+            for k in np.flatnonzero(explore):
+                actions[k] = rngs[k].integers(0, n_actions, size=greedy.shape[1])
+        return deterministic_rule(actions, n_actions)

@@ -401,17 +401,21 @@ def _enumeration(problem, horizon: int, max_policies: int) -> int:
 
 
 # ------------------------------------------------------------------------------ the three uses
-def run_footprint(problem, config) -> Footprint:
-    """Peak memory of a training run (``train.py``) with ``config`` on ``problem``."""
+def run_footprint(problem, config, n_seeds: int = 1) -> Footprint:
+    """Peak memory of a training run (``train.py``) with ``config`` on ``problem``, for
+    ``n_seeds`` seeds trained in one process (``--seeds``): every per-seed part times K (the
+    memory's contexts that seeds share, such as sigma_0, are counted once per seed, so a batch's
+    estimate is an upper bound)."""
+    K = n_seeds
     return Footprint(
         {
-            "networks": _networks(problem, config, loaded=False),
-            "sigma": _sigma(problem, config),
-            "plan": _plan(problem, config),
+            "networks": K * _networks(problem, config, loaded=False),
+            "sigma": K * _sigma(problem, config),
+            "plan": K * _plan(problem, config),
             "history tables": _history_tables(problem, config),
-            "replay memory": _replay(problem, config),
-            "minibatches": _minibatches(problem, config),
-            "evaluation": _evaluation(problem, config),
+            "replay memory": K * _replay(problem, config),
+            "minibatches": K * _minibatches(problem, config),
+            "evaluation": K * _evaluation(problem, config),
             "base": BASE_BYTES,
         }
     )
@@ -465,14 +469,16 @@ RUN_FIXES = (
 )
 
 
-def check_run_size(problem, config, what: str = "this run") -> None:
-    """Refuse, before anything is allocated, a training run that would not fit in memory
-    (``config.max_memory`` GB, or what is available).
+def check_run_size(problem, config, what: str = "this run", n_seeds: int = 1) -> None:
+    """Refuse, before anything is allocated, a training run of ``n_seeds`` seeds at once that
+    would not fit in memory (``config.max_memory`` GB, or what is available).
 
     :raises TooLargeError: one line with the estimate and the ways out.
     """
     limit = None if config.max_memory is None else int(config.max_memory * 1e9)
-    check_memory(run_footprint(problem, config), limit, what, RUN_FIXES)
+    fixes = RUN_FIXES if n_seeds == 1 else f"train fewer --seeds at once, {RUN_FIXES}"
+    what = what if n_seeds == 1 else f"{what} ({n_seeds} seeds at once)"
+    check_memory(run_footprint(problem, config, n_seeds), limit, what, fixes)
 
 
 def check_evaluation_size(problem, config, max_memory: float | None = None) -> None:

@@ -50,25 +50,31 @@ def layouts_of(views: Sequence[Sequence[AgentTimestepView]]) -> list[list[InputL
     return [[view.layout for view in chain] for chain in views]
 
 
-def new_memory(problem: DecPOMDP, config: RunConfig, layouts) -> EpisodeMemory:
-    """The run's episode memory, storing sigma and the earlier agents' rules when the learners
-    see them."""
+def new_memory(problem: DecPOMDP, config: RunConfig, layouts, n_seeds: int = 1) -> EpisodeMemory:
+    """The episode memory of ``n_seeds`` runs, storing sigma and the earlier agents' rules when
+    the learners see them."""
     n, h = problem.n_agents, config.horizon
     sigma_sizes = [layout.sigma_size for layout in layouts[0]] if config.uses_sigma else None
     rule_sizes = [layout.rule_size for layout in layouts[n - 1]] if config.uses_rules else None
-    return EpisodeMemory(config.buffer_size, n, h, sigma_sizes, rule_sizes)
+    return EpisodeMemory(config.buffer_size, n, h, sigma_sizes, rule_sizes, n_seeds)
 
 
 def build_learners(
-    views: Sequence[Sequence[AgentTimestepView]], config: RunConfig, memory: EpisodeMemory
+    views: Sequence[Sequence[AgentTimestepView]],
+    config: RunConfig,
+    memory: EpisodeMemory,
+    seeds: Sequence[int] | None = None,
 ) -> list[list[NextStepDQN]]:
     """One learner per (agent, timestep), ``learners[i][t]``, reading ``memory``, linked to its
-    successor.
+    successor, holding the networks of every seed.
 
-    Seeds: the networks of (i, t) from ``seed * 1000 + i * h + t``, its minibatch sampling from
-    ``seed * 7919 + i * h + t``.
+    Seeds: seed s's networks of (i, t) from ``s * 1000 + i * h + t``, its minibatch sampling
+    from ``s * 7919 + i * h + t``, whatever other seeds it is trained with.
+
+    :param seeds: the seeds trained together (default: ``[config.seed]``).
     """
     h = config.horizon
+    seeds = [config.seed] if seeds is None else list(seeds)
     learners = []
     for i, chain in enumerate(views):
         row = []
@@ -93,10 +99,11 @@ def build_learners(
                         "memory": memory,
                         "layout": view.layout,
                         "next_layout": chain[t + 1].layout if t + 1 < h else None,
-                        "seeds": [config.seed * 7_919 + i * h + t],
+                        "seeds": [s * 7_919 + i * h + t for s in seeds],
                     },
-                    seed=config.seed * 1_000 + i * h + t,
-                    device="cpu",
+                    seeds=[s * 1_000 + i * h + t for s in seeds],
+                    seed=seeds[0] * 1_000 + i * h + t,
+                    device=config.device,
                 )  # fmt: skip
             )
         learners.append(row)
@@ -158,6 +165,13 @@ def load_run(run_dir: str | Path, max_memory: float | None = None) -> SavedRun:
     """
     folder = RunFolder(Path(run_dir))
     config = folder.read_config()
+    record = folder.read_batch_record()
+    if record is not None and "runs" in record:
+        first = folder.path.parent / str(record["runs"][0])
+        raise RunError(
+            f"{folder.path} is the batch folder of seeds {record['seeds']}, which holds no "
+            f"models; evaluate one seed's run folder, e.g. {first}"
+        )
     problem = load_problem(config.problem, config.discount)
     check_evaluation_size(problem, config, max_memory)
     views = build_views(problem, config)

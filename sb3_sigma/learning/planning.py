@@ -32,11 +32,14 @@ class Plan:
         unless the learners see sigma).
     :param rule_rows: flattened float32 rules of agents 0..n-2 of every seed per step,
         ``[K, size]`` (``None`` unless sigma-delta-DQN).
+    :param diverged: per seed, which network first gave a non-finite Q-value (``""``: none);
+        only a plan made with ``strict=False`` can have any.
     """
 
     rules: list[list[np.ndarray]]
     sigmas: list[np.ndarray] | None
     rule_rows: list[np.ndarray] | None
+    diverged: np.ndarray
 
     def seed_rules(self, k: int) -> list[list[np.ndarray]]:
         """Seed k's joint policy, ``rules[t][i]`` of ``[n_aoh, A^i]``."""
@@ -49,6 +52,7 @@ def plan_episode(
     learners: Sequence[Sequence[NextStepDQN]],
     exploration: Exploration | None,
     rngs: Sequence[np.random.Generator] | None,
+    strict: bool = True,
 ) -> Plan:
     """Reconstruct every step's joint rule of every seed from the networks and roll sigma
     forward.
@@ -60,13 +64,16 @@ def plan_episode(
     :param learners: ``learners[i][t]``, each holding the K seeds' networks.
     :param exploration: shapes the rules; ``None`` gives the greedy plan (and draws nothing).
     :param rngs: one generator per seed (``None`` for the greedy plan).
-    :raises DivergedError: a network gives a non-finite Q-value.
+    :param strict: a non-finite Q-value raises; otherwise the plan goes on and
+        :attr:`Plan.diverged` names each seed's first non-finite network.
+    :raises DivergedError: (``strict``) a network gives a non-finite Q-value.
     """
     n, horizon = len(layouts), len(layouts[0])
     n_seeds = learners[0][0].n_seeds
     first = layouts[0][0]
     sees_sigma, sees_rules = first.sees_sigma, first.sees_rules
     explore = None
+    diverged = np.full(n_seeds, "", dtype=object)
     if exploration is not None:
         explore = np.stack([exploration.draw(horizon, n, rng) for rng in rngs])
     tracker = BatchedSigmaTracker(problem, n_seeds, first.statistic) if sees_sigma else None
@@ -82,24 +89,25 @@ def plan_episode(
                 parts.append(sigma_rows)
             if layout.rule_size:
                 parts.append(np.concatenate(earlier, axis=1)[:, : layout.rule_size])
-            q = learners[i][t].history_q_values(
-                th.from_numpy(layout.history_table), th.from_numpy(np.concatenate(parts, axis=1))
+            learner = learners[i][t]
+            q = learner.history_q_values(
+                th.from_numpy(layout.history_table).to(learner.device),
+                th.from_numpy(np.concatenate(parts, axis=1)).to(learner.device),
             )
-            finite = th.isfinite(q).flatten(1).all(dim=1).numpy()
+            finite = th.isfinite(q).flatten(1).all(dim=1).cpu().numpy()
             if not finite.all():
-                seed = f"seed {learners[i][t].seeds[int(np.argmin(finite))]}, " * (n_seeds > 1)
-                raise DivergedError(f"{seed}agent {i} at t={t} has non-finite Q-values")
-            greedy = q.argmax(dim=2).numpy()
+                if strict:
+                    k = int(np.argmin(finite))
+                    seed = f"seed {learner.seeds[k]}, " * (n_seeds > 1)
+                    raise DivergedError(f"{seed}agent {i} at t={t} has non-finite Q-values")
+                for k in np.flatnonzero(~finite & (diverged == "")):
+                    diverged[k] = f"agent {i} at t={t} has non-finite Q-values"
+            greedy = q.argmax(dim=2).cpu().numpy()
             n_actions = q.shape[2]
             if exploration is None:
-                rule = np.stack([deterministic_rule(g, n_actions) for g in greedy])
+                rule = deterministic_rule(greedy, n_actions)
             else:
-                rule = np.stack(
-                    [
-                        exploration.rule(greedy[k], n_actions, bool(explore[k, t, i]), rngs[k])
-                        for k in range(n_seeds)
-                    ]
-                )
+                rule = exploration.rules(greedy, n_actions, explore[:, t, i], rngs)
             joint.append(rule)
             if sees_rules and i < n - 1:
                 earlier.append(rule.reshape(n_seeds, -1).astype(np.float32))
@@ -110,7 +118,7 @@ def plan_episode(
                 tracker.step(joint)
         if sees_rules:
             rule_rows.append(np.concatenate([empty, *earlier], axis=1))
-    return Plan(rules, sigmas, rule_rows)
+    return Plan(rules, sigmas, rule_rows, diverged)
 
 
 def greedy_policies(

@@ -3,9 +3,13 @@
 A run folder holds ``config.json`` (the settings), ``command.txt`` (the command line), ``tb/``
 (TensorBoard events), ``models/agent{i}_t{t}.zip`` (one standard SB3 zip per learner),
 ``checkpoint.pt`` (when checkpoints are on), ``results.json`` (the final evaluation, or the
-``"diverged"`` status) and, for runs of a sweep, ``sweep_run.json``. :class:`RunFolder` is the
-one place that knows these names; files are replaced atomically, so a killed process never
-leaves half a file. Loading a run's learners is :func:`sb3_sigma.learning.learners.load_run`.
+``"diverged"`` status) and, for runs of a sweep, ``sweep_run.json``. A run trained in a batch
+of seeds (``train.py --seeds``) has no checkpoint of its own but a ``batch.json`` naming its
+batch folder, which holds the batch's ``config.json`` (of its first seed), ``command.txt``,
+``checkpoint.pt`` and a ``batch.json`` listing the seeds and their run folders.
+:class:`RunFolder` is the one place that knows these names; files are replaced atomically, so a
+killed process never leaves half a file. Loading a run's learners is
+:func:`sb3_sigma.learning.learners.load_run`.
 """
 
 from __future__ import annotations
@@ -69,6 +73,11 @@ class RunFolder:
         return self.path / "models"
 
     @property
+    def batch_record(self) -> Path:
+        """``batch.json``: in a batch folder its seeds and runs, in a run of a batch its batch."""
+        return self.path / "batch.json"
+
+    @property
     def sweep_record(self) -> Path:
         """What a sweep records about the run (written by the sweep, read by reports)."""
         return self.path / "sweep_run.json"
@@ -98,15 +107,19 @@ class RunFolder:
     def write_results(self, results: dict) -> None:
         atomic_write_text(self.results, json.dumps(results, indent=2) + "\n")
 
-    def save_models(self, learners: Sequence[Sequence]) -> None:
-        """One standard SB3 zip per (agent, timestep), each replaced atomically."""
+    def save_models(self, learners: Sequence[Sequence], k: int = 0) -> None:
+        """Seed ``k``'s networks (of learners holding a batch of seeds), one standard SB3 zip
+        per (agent, timestep), each replaced atomically."""
         self.models.mkdir(parents=True, exist_ok=True)
         for i, chain in enumerate(learners):
             for t, learner in enumerate(chain):
                 final = self.model(i, t)
                 partial = final.with_name(final.stem + ".partial.zip")
-                learner.save(partial)
+                learner.save_seed(k, partial)
                 os.replace(partial, final)
+
+    def write_batch_record(self, record: dict) -> None:
+        atomic_write_text(self.batch_record, json.dumps(record, indent=2) + "\n")
 
     def save_checkpoint(self, state: dict) -> None:
         """Write the state of a run (:meth:`~sb3_sigma.learning.trainer.Trainer.state_dict`)
@@ -145,6 +158,15 @@ class RunFolder:
             return json.loads(self.results.read_text())
         except (FileNotFoundError, json.JSONDecodeError):
             return None
+
+    def read_batch_record(self) -> dict | None:
+        """``batch.json``, or ``None`` for a run trained alone."""
+        try:
+            return json.loads(self.batch_record.read_text())
+        except FileNotFoundError:
+            return None
+        except json.JSONDecodeError as error:
+            raise RunError(f"{self.batch_record} is not valid JSON ({error})") from None
 
     def load_checkpoint(self) -> dict:
         """The state saved by :meth:`save_checkpoint`.

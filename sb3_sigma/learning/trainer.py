@@ -16,14 +16,21 @@ One iteration (SPEC section 3, thesis Alg. 4, DESIGN "the data's path"):
 5. **Watch.** Every ``eval_interval`` iterations: the greedy plan's exact value, a simulated
    mean, whether it is optimal and an equilibrium, TD losses and speed, to TensorBoard.
 
+**K seeds at once** (``train.py --seeds 0-49``). Every step above runs for all K seeds in one
+array operation (the learners hold the K seeds' networks as stacked parameters, the memory holds
+K rings, each seed draws from its own generators), and each seed's numbers are exactly those it
+has trained alone. Every seed writes its own run folder, identical to a lone run's but for its
+checkpoint: the batch's checkpoint lives in the batch folder (:mod:`sb3_sigma.learning.runs`),
+which ``--resume`` continues. A lone run is K = 1.
+
 A non-finite loss or Q-value stops the run (:class:`~sb3_sigma.errors.DivergedError`): the last
 checkpoint and the TensorBoard events stay as they were, and ``results.json`` records the
-``"diverged"`` status.
+``"diverged"`` status. In a batch only that seed stops: its ``results.json`` records it, the
+other seeds go on, and the process ends with that error once they finish.
 """
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 from collections.abc import Sequence
@@ -33,17 +40,17 @@ import numpy as np
 import torch as th
 from gymnasium.utils import seeding
 
-from ..core.evaluation import evaluate_policy, known_optimum
+from ..core.evaluation import evaluate_policies_batch, known_optimum
 from ..core.forcing import parse_forced_policy, reachable_follows
 from ..core.histories import extend_aoh
 from ..core.problems import load_problem
-from ..core.simulate import sample_rows, transition
+from ..core.simulate import sample_rows_batch, transition
 from ..errors import ConfigError, DivergedError, RunError
 from .config import RunConfig, flag, is_thesis_budget
 from .exploration import Exploration
 from .footprint import check_run_size
 from .learners import build_learners, build_views, layouts_of, new_memory
-from .planning import greedy_policy, plan_episode
+from .planning import Plan, plan_episode
 from .runs import RunFolder
 
 #: What a run that diverged can change; the one line of a divergence names them.
@@ -51,19 +58,38 @@ DIVERGENCE_FIXES = "lower --learning-rate or --reward-scale, or set --max-grad-n
 
 
 class Trainer:
-    """Trains every learner of one run and writes its run folder.
+    """Trains every learner of one run, or of a batch of seeds, and writes their run folders.
 
-    Make one with :meth:`create` (a new run folder) or :meth:`resume` (from a checkpoint).
+    Make one with :meth:`create` (new run folders) or :meth:`resume` (from a checkpoint).
 
-    :param config: the run settings.
-    :param folder: the run folder it writes (a :class:`RunFolder` or its path).
+    :param config: the run settings (of the first seed, for a batch).
+    :param folder: where the checkpoint goes: the run folder of a lone run, the batch folder of a
+        batch (a :class:`RunFolder` or its path).
+    :param seeds: the seeds trained together (default: ``[config.seed]``, a lone run). The run
+        folders of a batch are ``config.seed_config(seed).run_name()`` beside ``folder``.
     """
 
-    def __init__(self, config: RunConfig, folder: RunFolder | str | Path) -> None:
+    def __init__(
+        self, config: RunConfig, folder: RunFolder | str | Path, seeds: Sequence[int] | None = None
+    ) -> None:
         self.config = config.validate()
         self.folder = folder if isinstance(folder, RunFolder) else RunFolder(Path(folder))
+        self.seeds = [config.seed] if seeds is None else [int(seed) for seed in seeds]
+        K = len(self.seeds)
+        if K > 1 and config.force_policy:
+            raise ConfigError(
+                f"{flag('force_policy')} trains one seed per process; give one --seed (a sweep "
+                "runs forced configurations one seed per process)"
+            )
+        if config.device != "cpu" and not th.cuda.is_available():
+            raise ConfigError(f"--device {config.device}: torch sees no GPU here; use --device cpu")
+        if K == 1:
+            self.configs, self.runs = [config], [self.folder]
+        else:
+            self.configs = [config.seed_config(seed) for seed in self.seeds]
+            self.runs = [RunFolder(self.folder.path.parent / c.run_name()) for c in self.configs]
         problem = load_problem(config.problem, config.discount)
-        check_run_size(problem, config)
+        check_run_size(problem, config, n_seeds=K)
         th.set_num_threads(config.torch_threads)
         self.problem = problem
         try:
@@ -75,47 +101,76 @@ class Trainer:
         h, n = config.horizon, problem.n_agents
         self.views = build_views(problem, config)
         self.layouts = layouts_of(self.views)
-        self.memory = new_memory(problem, config, self.layouts)
-        self.learners = build_learners(self.views, config, self.memory)
+        self.memory = new_memory(problem, config, self.layouts, K)
+        self.learners = build_learners(self.views, config, self.memory, self.seeds)
         self.exploration = Exploration(config.exploration, config.epsilon)
-        self.rng = np.random.default_rng(config.seed)
-        # The simulator's generator as PettingZoo's DecPOMDPEnv.reset(seed=seed) leaves it (it
-        # draws a start state), so that runs keep the numbers of the trainer that stepped it.
-        self.env_rng = seeding.np_random(config.seed)[0]
-        sample_rows(problem.b0[None], self.env_rng)
+        self.rngs = [np.random.default_rng(seed) for seed in self.seeds]
+        # Each seed's simulator generator as PettingZoo's DecPOMDPEnv.reset(seed=seed) leaves it
+        # (it draws a start state), so that runs keep the numbers of the trainer that stepped it.
+        self.env_rngs = [seeding.np_random(seed)[0] for seed in self.seeds]
+        sample_rows_batch(np.broadcast_to(problem.b0, (K, problem.n_states)), self.env_rngs)
         self.optimum = known_optimum(problem, h)
         self.iteration = 0
         self.force_ended_at: int | None = None if self.forced else 0
         self.force_reached: bool | None = None
-        self.loss_sums = np.zeros((n, h))
+        #: per seed, why it diverged (``""``: it did not) and at which iteration
+        self.diverged = [""] * K
+        self.diverged_at = [0] * K
+        self.loss_sums = np.zeros((K, n, h))
         self.loss_counts = 0
-        self.history: list[dict] = []
+        self.history: list[list[dict]] = [[] for _ in range(K)]
 
     @classmethod
-    def create(cls, config: RunConfig, command: Sequence[str]) -> Trainer:
-        """A trainer writing a new run folder ``<log_dir>/<run name>``.
+    def create(
+        cls, config: RunConfig, command: Sequence[str], seeds: Sequence[int] | None = None
+    ) -> Trainer:
+        """A trainer writing new run folders in ``config.log_dir``: ``<run name>`` for a lone
+        run, one per seed plus the batch folder ``config.batch_name(seeds)`` for a batch.
 
-        Everything is checked and built before the folder is made.
+        Everything is checked and built before any folder is made.
 
-        :raises RunError: the folder exists already (nothing in it is touched).
+        :raises RunError: a folder exists already (nothing in it is touched).
         """
         config.validate()
         if Path(config.problem).is_file():
             config.problem = str(Path(config.problem).resolve())
-        folder = RunFolder(Path(config.log_dir) / config.run_name())
+        seeds = [config.seed] if seeds is None or len(seeds) == 1 else list(seeds)
+        if len(seeds) == 1:
+            config.seed = seeds[0]
+        log_dir = Path(config.log_dir)
+        name = config.run_name() if len(seeds) == 1 else config.batch_name(seeds)
+        folder = RunFolder(log_dir / name)
         folder.ensure_new()
-        trainer = cls(config, folder)
+        trainer = cls(config, folder, seeds)
+        for run in trainer.runs:
+            run.ensure_new()
         folder.create(config, command)
+        if len(seeds) > 1:
+            names = [run.name for run in trainer.runs]
+            folder.write_batch_record({"seeds": seeds, "runs": names})
+            for run, seed_config in zip(trainer.runs, trainer.configs, strict=True):
+                run.create(seed_config, command)
+                run.write_batch_record({"batch": folder.name, "seed": seed_config.seed})
         return trainer
 
     @classmethod
     def resume(cls, run_dir: str | Path) -> Trainer:
-        """A trainer restored from the last checkpoint of ``run_dir``.
+        """A trainer restored from the last checkpoint of ``run_dir`` (a lone run or a batch
+        folder).
 
-        :raises RunError: no checkpoint, or the run already ended.
+        :raises RunError: no checkpoint, the run already ended, or ``run_dir`` is one seed of a
+            batch (resume its batch folder).
         """
         folder = RunFolder(Path(run_dir))
         config = folder.read_config()
+        record = folder.read_batch_record()
+        if record is not None and "batch" in record:
+            batch = folder.path.parent / str(record["batch"])
+            raise RunError(
+                f"{folder.path} is seed {record.get('seed')} of a batch; resume the batch with "
+                f"--resume {batch}"
+            )
+        seeds = None if record is None else [int(seed) for seed in record["seeds"]]
         ended = folder.read_results()
         if ended is not None and ended.get("status") == "diverged":
             raise RunError(
@@ -123,9 +178,10 @@ class Trainer:
                 f"{ended.get('iteration')}; start a new run with other settings"
             )
         state = folder.load_checkpoint()
-        trainer = cls(config, folder)
+        trainer = cls(config, folder, seeds)
         trainer.load_state_dict(state)
-        if trainer.iteration >= trainer.total_iterations and folder.results.is_file():
+        finished = all(run.results.is_file() for run in trainer.runs)
+        if trainer.iteration >= trainer.total_iterations and finished:
             raise RunError(f"{folder.path} already finished ({trainer.iteration} iterations)")
         return trainer
 
@@ -134,61 +190,118 @@ class Trainer:
     def forcing(self) -> bool:
         return self.force_ended_at is None
 
-    def run_iteration(self) -> None:
-        """Plan, simulate, store and learn one episode (the five steps of the module docstring).
+    @property
+    def n_seeds(self) -> int:
+        return len(self.seeds)
 
-        :raises DivergedError: a non-finite Q-value or loss, naming the learner.
+    @property
+    def active(self) -> list[int]:
+        """The indices of the seeds that have not diverged."""
+        return [k for k, why in enumerate(self.diverged) if not why]
+
+    def run_iteration(self) -> None:
+        """Plan, simulate, store and learn one episode of every seed (the five steps of the
+        module docstring).
+
+        :raises DivergedError: a lone run's (or every seed's) Q-values or loss are non-finite,
+            naming the learner.
         """
-        problem, h, n = self.problem, self.config.horizon, self.problem.n_agents
-        plan = plan_episode(problem, self.layouts, self.learners, self.exploration, [self.rng])
-        rules = plan.seed_rules(0)
-        state = sample_rows(problem.b0[None], self.env_rng)
-        current = np.zeros(n, dtype=np.int64)
-        histories = np.zeros((n, h), dtype=np.int64)
-        actions = np.zeros((n, h), dtype=np.int64)
-        rewards = np.zeros(h, dtype=np.float32)
-        for t in range(h):
-            histories[:, t] = current
-            for i in range(n):
-                actions[i, t] = sample_rows(rules[t][i][current[i : i + 1]], self.rng)[0]
-            joint_action = problem.joint_action(actions[:, t])
-            reward, state, joint_observation = transition(
-                problem, state, np.array([joint_action]), [self.env_rng]
-            )
-            r = float(reward[0])
-            if self.forcing:
-                r = 0.0 if joint_action == self.forced[t] else -10.0
-            rewards[t] = r * self.config.reward_scale
-            obs = problem.individual_observations(int(joint_observation[0]))
-            for i in range(n):
-                A, O = problem.n_actions[i], problem.n_observations[i]
-                current[i] = extend_aoh(current[i], actions[i, t], obs[i], A, O)
-        self.memory.add(histories[None], actions[None], rewards[None], plan.sigmas, plan.rule_rows)
+        h, n = self.config.horizon, self.problem.n_agents
+        at = self.iteration + 1
+        plan = plan_episode(
+            self.problem, self.layouts, self.learners, self.exploration, self.rngs, strict=False
+        )
+        self._diverge(plan.diverged, at)
+        histories, actions, rewards = self._simulate(plan)
+        self.memory.add(histories, actions, rewards, plan.sigmas, plan.rule_rows)
         self.iteration += 1
         if self.memory.size >= self.config.learning_starts:
             for i in range(n):
                 for t in range(h):
                     learner = self.learners[i][t]
                     learner.train(gradient_steps=1, batch_size=self.config.batch_size)
-                    if not math.isfinite(learner.last_loss):
-                        raise DivergedError(f"agent {i} at t={t} has a non-finite loss")
-                    self.loss_sums[i, t] += learner.last_loss
+                    losses = learner.last_losses
+                    finite = np.isfinite(losses)
+                    why = np.where(finite, "", f"agent {i} at t={t} has a non-finite loss")
+                    self._diverge(why, at)
+                    self.loss_sums[:, i, t] += np.where(finite, losses, 0.0)
             self.loss_counts += 1
         if self.iteration % self.config.target_update_interval == 0:
             for chain in self.learners:
                 for learner in chain:
                     learner.sync_target()
 
-    # -------------------------------------------------------------------------------- evaluation
-    def greedy_policy(self) -> list[list[np.ndarray]]:
-        return greedy_policy(self.problem, self.layouts, self.learners)
+    def _simulate(self, plan: Plan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One episode of every seed by its planned rules, stepped by
+        :func:`~sb3_sigma.core.simulate.transition`: the AOH indices and actions ``[K, n, h]``
+        and the (scaled, or forced) rewards ``[K, h]``."""
+        problem, h, n, K = self.problem, self.config.horizon, self.problem.n_agents, self.n_seeds
+        state = sample_rows_batch(np.broadcast_to(problem.b0, (K, problem.n_states)), self.env_rngs)
+        current = np.zeros((K, n), dtype=np.int64)
+        histories = np.zeros((K, n, h), dtype=np.int64)
+        actions = np.zeros((K, n, h), dtype=np.int64)
+        rewards = np.zeros((K, h), dtype=np.float32)
+        seeds = np.arange(K)
+        for t in range(h):
+            histories[:, :, t] = current
+            for i in range(n):
+                rows = plan.rules[t][i][seeds, current[:, i]]
+                actions[:, i, t] = sample_rows_batch(rows, self.rngs)
+            joint_action = np.ravel_multi_index(tuple(actions[:, :, t].T), problem.n_actions)
+            reward, state, joint_observation = transition(
+                problem, state, joint_action, self.env_rngs
+            )
+            if self.forcing:
+                reward = np.where(joint_action == self.forced[t], 0.0, -10.0)
+            rewards[:, t] = reward * self.config.reward_scale
+            observations = np.unravel_index(joint_observation, problem.n_observations)
+            for i in range(n):
+                A, O = problem.n_actions[i], problem.n_observations[i]
+                current[:, i] = extend_aoh(current[:, i], actions[:, i, t], observations[i], A, O)
+        return histories, actions, rewards
 
-    def evaluate(self, episodes: int) -> dict:
-        """Exact value and simulated mean of the greedy joint policy."""
-        return evaluate_policy(
-            self.problem, self.greedy_policy(), episodes, self.optimum,
-            rng=np.random.default_rng([self.config.seed, self.iteration]),
+    def _diverge(self, why: Sequence[str], at: int) -> None:
+        """Stop the seeds that ``why`` names (a reason per seed, ``""`` for none): a lone run
+        raises; in a batch the seed's ``results.json`` records it and the others go on.
+
+        :raises DivergedError: a lone run, or the last seed of a batch, diverged.
+        """
+        for k in [k for k in self.active if why[k]]:
+            self.diverged[k], self.diverged_at[k] = str(why[k]), at
+            if self.n_seeds > 1:
+                self._write_divergence(k)
+        if any(self.diverged) and (self.n_seeds == 1 or not self.active):
+            raise DivergedError(self.diverged[0] if self.n_seeds == 1 else "every seed diverged")
+
+    def _write_divergence(self, k: int) -> None:
+        at = self.diverged_at[k]
+        message = f"training diverged at iteration {at}: {self.diverged[k]}; {DIVERGENCE_FIXES}"
+        self.runs[k].write_results(
+            {"run": self.runs[k].name, "status": "diverged", "iteration": at, "error": message,
+             "wall_seconds": round(self.wall_seconds, 3)}
         )  # fmt: skip
+
+    # -------------------------------------------------------------------------------- evaluation
+    def greedy_plan(self) -> Plan:
+        """The greedy joint policies of every seed's networks."""
+        return plan_episode(self.problem, self.layouts, self.learners, None, None, strict=False)
+
+    def greedy_policy(self, k: int = 0) -> list[list[np.ndarray]]:
+        """Seed ``k``'s greedy joint policy, ``rules[t][i]``."""
+        return self.greedy_plan().seed_rules(k)
+
+    def evaluate(self, episodes: int) -> list[dict | None]:
+        """Exact value and simulated mean of every seed's greedy joint policy (``None`` for a
+        seed that diverged); seed s's episodes are drawn from ``default_rng([s, iteration])``."""
+        active = self.active
+        plan = self.greedy_plan()
+        policies = [[rule[active] for rule in joint] for joint in plan.rules]
+        rngs = [np.random.default_rng([self.seeds[k], self.iteration]) for k in active]
+        results = evaluate_policies_batch(self.problem, policies, episodes, self.optimum, rngs)
+        evaluations: list[dict | None] = [None] * self.n_seeds
+        for k, result in zip(active, results, strict=True):
+            evaluations[k] = result
+        return evaluations
 
     def _maybe_end_forcing(self) -> None:
         c = self.config
@@ -201,19 +314,24 @@ class Trainer:
             self.memory.clear()
 
     # ---------------------------------------------------------------------------------- the loop
-    def train(self) -> dict:
+    def train(self) -> list[dict]:
         """Run to the end of the budget, writing TensorBoard events, checkpoints, models and
-        ``results.json``; returns the results.
+        ``results.json``; returns every seed's results.
 
-        :raises DivergedError: training diverged; ``results.json`` then has status
-            ``"diverged"`` and the last checkpoint is left as it was.
+        :raises DivergedError: training diverged (a lone run, or any seed of a batch once the
+            others have finished); the seed's ``results.json`` then has status ``"diverged"``
+            and the last checkpoint is left as it was.
         """
         from torch.utils.tensorboard import SummaryWriter
         from tqdm import tqdm
 
         c = self.config
-        writer = SummaryWriter(str(self.folder.tensorboard), purge_step=self.iteration + 1)
-        start, tick, tick_iteration = time.time(), time.time(), self.iteration
+        self._started = time.time() - self._previous_seconds
+        writers = {
+            k: SummaryWriter(str(self.runs[k].tensorboard), purge_step=self.iteration + 1)
+            for k in self.active
+        }
+        tick, tick_iteration = time.time(), self.iteration
         bar = tqdm(
             total=self.total_iterations, initial=self.iteration, disable=not c.progress,
             unit="it", dynamic_ncols=True, file=sys.stderr,
@@ -222,29 +340,47 @@ class Trainer:
             while self.iteration < self.total_iterations:
                 self.run_iteration()
                 bar.update(1)
+                for k in [k for k in writers if self.diverged[k]]:
+                    writers.pop(k).close()
                 if self.iteration % c.eval_interval == 0:
                     if self.forcing:
                         self._maybe_end_forcing()
                     now = time.time()
                     speed = (self.iteration - tick_iteration) / max(now - tick, 1e-9)
                     tick, tick_iteration = now, self.iteration
-                    self._log_evaluation(writer, bar, speed)
+                    self._log_evaluation(writers, bar, speed)
                 if c.checkpoint_interval and self.iteration % c.checkpoint_interval == 0:
                     self.folder.save_checkpoint(self.state_dict())
-        except DivergedError as error:
+        except DivergedError:
             # The iteration that diverged never counted; the last checkpoint stays as it was.
-            at = self.iteration + 1
-            message = f"training diverged at iteration {at}: {error}; {DIVERGENCE_FIXES}"
-            self.folder.write_results(
-                {"run": self.folder.name, "status": "diverged", "iteration": at,
-                 "error": message, "wall_seconds": round(time.time() - start, 3)}
-            )  # fmt: skip
-            raise DivergedError(message) from None
+            if self.n_seeds == 1:
+                self._write_divergence(0)
+                message = self.runs[0].read_results()["error"]
+                raise DivergedError(message) from None
         finally:
             bar.close()
-            writer.flush()
-            writer.close()
-        return self.finish(time.time() - start)
+            for writer in writers.values():
+                writer.flush()
+                writer.close()
+        results = self.finish() if self.active else []
+        if any(self.diverged):
+            seeds = [self.seeds[k] for k, why in enumerate(self.diverged) if why]
+            first = self.diverged.index(next(why for why in self.diverged if why))
+            raise DivergedError(
+                f"{len(seeds)} of {self.n_seeds} seeds diverged (seed "
+                f"{', '.join(map(str, seeds))}; seed {self.seeds[first]} at iteration "
+                f"{self.diverged_at[first]}: {self.diverged[first]}); their results.json say so, "
+                f"the other seeds finished; {DIVERGENCE_FIXES}"
+            )
+        return results
+
+    @property
+    def wall_seconds(self) -> float:
+        """Seconds spent training, over every session of the run."""
+        started = getattr(self, "_started", None)
+        return self._previous_seconds if started is None else time.time() - started
+
+    _previous_seconds = 0.0
 
     @property
     def total_iterations(self) -> int:
@@ -255,45 +391,51 @@ class Trainer:
             return self.config.iterations + self.config.force_max_iterations
         return self.force_ended_at + self.config.iterations
 
-    def _log_evaluation(self, writer, bar, speed: float) -> None:
-        result = self.evaluate(self.config.eval_episodes)
+    def _log_evaluation(self, writers: dict, bar, speed: float) -> None:
+        evaluations = self.evaluate(self.config.eval_episodes)
         step = self.iteration
-        writer.add_scalar("eval/mean_reward", result["mean_reward"], step)
-        writer.add_scalar("eval/exact_value", result["exact_value"], step)
-        writer.add_scalar("eval/equilibrium", float(result["equilibrium"]), step)
-        if result["optimal"] is not None:
-            writer.add_scalar("eval/optimal", float(result["optimal"]), step)
-        writer.add_scalar("time/iterations_per_second", speed, step)
-        if self.forced is not None:
-            writer.add_scalar("force/active", float(self.forcing), step)
-        if self.loss_counts:
-            for i, chain in enumerate(self.loss_sums):
-                for t, total in enumerate(chain):
-                    writer.add_scalar(f"loss/agent{i}_t{t}", total / self.loss_counts, step)
-            self.loss_sums[:] = 0.0
-            self.loss_counts = 0
-        self.history.append({"iteration": step, **result})
-        bar.set_postfix(
-            eval=f"{result['mean_reward']:.2f}", exact=f"{result['exact_value']:.4f}",
-            opt=result["optimal"], eq=result["equilibrium"],
-        )  # fmt: skip
+        means = self.loss_sums / max(self.loss_counts, 1)
+        for k, writer in writers.items():
+            result = evaluations[k]
+            writer.add_scalar("eval/mean_reward", result["mean_reward"], step)
+            writer.add_scalar("eval/exact_value", result["exact_value"], step)
+            writer.add_scalar("eval/equilibrium", float(result["equilibrium"]), step)
+            if result["optimal"] is not None:
+                writer.add_scalar("eval/optimal", float(result["optimal"]), step)
+            writer.add_scalar("time/iterations_per_second", speed, step)
+            if self.forced is not None:
+                writer.add_scalar("force/active", float(self.forcing), step)
+            if self.loss_counts:
+                for i, chain in enumerate(means[k]):
+                    for t, mean in enumerate(chain):
+                        writer.add_scalar(f"loss/agent{i}_t{t}", mean, step)
+        self.loss_sums[:] = 0.0
+        self.loss_counts = 0
+        for k in self.active:
+            self.history[k].append({"iteration": step, **evaluations[k]})
+        bar.set_postfix(progress_fields([evaluations[k] for k in self.active], self.n_seeds))
 
-    def finish(self, seconds: float) -> dict:
-        """Save the models and the final evaluation as ``results.json``."""
-        self.folder.save_models(self.learners)
-        result = self.evaluate(self.config.final_eval_episodes)
-        results = {
-            "run": self.folder.name,
-            "status": "finished",
-            "iterations": self.iteration,
-            "final_episodes": self.config.final_eval_episodes,
-            **result,
-            "optimum": self.optimum,
-            "wall_seconds": round(seconds, 3),
-            "force_phase_iterations": self.force_ended_at if self.forced else None,
-            "thesis_budget": is_thesis_budget(self.config),
-        }
-        self.folder.write_results(results)
+    def finish(self) -> list[dict]:
+        """Save every running seed's models and final evaluation as its ``results.json``."""
+        evaluations = self.evaluate(self.config.final_eval_episodes)
+        results = []
+        for k in self.active:
+            run = self.runs[k]
+            run.save_models(self.learners, k)
+            result = {
+                "run": run.name,
+                "status": "finished",
+                "iterations": self.iteration,
+                "final_episodes": self.config.final_eval_episodes,
+                **evaluations[k],
+                "optimum": self.optimum,
+                "wall_seconds": round(self.wall_seconds, 3),
+                "seeds_in_process": self.n_seeds,
+                "force_phase_iterations": self.force_ended_at if self.forced else None,
+                "thesis_budget": is_thesis_budget(self.config),
+            }
+            run.write_results(result)
+            results.append(result)
         if self.config.checkpoint_interval:
             self.folder.save_checkpoint(self.state_dict())
         return results
@@ -303,29 +445,63 @@ class Trainer:
         """Everything the run needs to continue bit for bit, each component's own state."""
         return {
             "iteration": self.iteration,
+            "seeds": self.seeds,
             "force_ended_at": self.force_ended_at,
             "force_reached": self.force_reached,
+            "diverged": self.diverged,
+            "diverged_at": self.diverged_at,
             "learners": [[learner.state_dict() for learner in chain] for chain in self.learners],
             "memory": self.memory.state_dict(),
-            "rng": self.rng.bit_generator.state,
-            "env_rng": self.env_rng.bit_generator.state,
+            "rngs": [rng.bit_generator.state for rng in self.rngs],
+            "env_rngs": [rng.bit_generator.state for rng in self.env_rngs],
             "torch_rng": th.get_rng_state(),
             "loss_sums": self.loss_sums,
             "loss_counts": self.loss_counts,
             "history": self.history,
+            "wall_seconds": self.wall_seconds,
         }
 
     def load_state_dict(self, state: dict) -> None:
+        if state.get("seeds", self.seeds) != self.seeds:
+            raise RunError(
+                f"{self.folder.checkpoint} holds seeds {state['seeds']}, not {self.seeds}; "
+                "resume the folder it was written in"
+            )
         self.iteration = state["iteration"]
         self.force_ended_at = state["force_ended_at"]
         self.force_reached = state["force_reached"]
+        self.diverged, self.diverged_at = list(state["diverged"]), list(state["diverged_at"])
         for chain, saved_chain in zip(self.learners, state["learners"], strict=True):
             for learner, saved in zip(chain, saved_chain, strict=True):
                 learner.load_state_dict(saved)
         self.memory.load_state_dict(state["memory"])
-        self.rng.bit_generator.state = state["rng"]
-        self.env_rng.bit_generator.state = state["env_rng"]
+        for rng, saved in zip(self.rngs, state["rngs"], strict=True):
+            rng.bit_generator.state = saved
+        for rng, saved in zip(self.env_rngs, state["env_rngs"], strict=True):
+            rng.bit_generator.state = saved
         th.set_rng_state(state["torch_rng"])
         self.loss_sums = state["loss_sums"]
         self.loss_counts = state["loss_counts"]
         self.history = state["history"]
+        self._previous_seconds = float(state["wall_seconds"])
+
+
+def progress_fields(evaluations: Sequence[dict], n_seeds: int) -> dict[str, str]:
+    """What the progress bar shows of the latest evaluation: a lone run's simulated mean, exact
+    value, optimality and equilibrium; for a batch how many seeds are optimal now and the best
+    and worst exact values (and how many diverged)."""
+    if n_seeds == 1 and evaluations:
+        (result,) = evaluations
+        return {
+            "eval": f"{result['mean_reward']:.2f}", "exact": f"{result['exact_value']:.4f}",
+            "opt": str(result["optimal"]), "eq": str(result["equilibrium"]),
+        }  # fmt: skip
+    exact = [result["exact_value"] for result in evaluations]
+    fields = {
+        "optimal": f"{sum(bool(result['optimal']) for result in evaluations)}/{n_seeds}",
+        "best": f"{max(exact):.4f}" if exact else "-",
+        "worst": f"{min(exact):.4f}" if exact else "-",
+    }
+    if len(evaluations) < n_seeds:
+        fields["diverged"] = str(n_seeds - len(evaluations))
+    return fields
