@@ -1,7 +1,10 @@
 """Real learning: a fixed seed of sigma-delta-DQN finds the exact Dec-Tiger h=3 optimum.
 
 The budget is the quick one of the README's quick start (not the thesis budget: fewer iterations,
-a larger step size and rewards scaled by 0.02), and runs in well under two minutes.
+a larger step size and rewards scaled by 0.02), and runs in well under two minutes. At this
+budget few seeds reach the optimum and which ones depends on float rounding, so the test pins the
+dense first layers (``sparse_inputs="off"``), on which seed 0 does; the sparse path gives the
+dense numbers to float rounding (tests/test_sparse.py).
 """
 
 import pytest
@@ -15,7 +18,7 @@ def test_sigma_delta_dqn_reaches_the_exact_optimum(tmp_path):
         horizon=3, learner="sigma-delta", exploration="sequenced", net="large", seed=0,
         iterations=2_000, learning_starts=200, buffer_size=2_000, target_update_interval=200,
         learning_rate=0.003, reward_scale=0.02, eval_interval=250, eval_episodes=100,
-        final_eval_episodes=1_000, progress=False,
+        final_eval_episodes=1_000, progress=False, sparse_inputs="off",
     )  # fmt: skip
     trainer = Trainer(config, tmp_path)
     trainer.train()

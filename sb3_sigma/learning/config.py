@@ -149,6 +149,11 @@ class RunConfig:
         "memory available)", "float", above=0.0, optional=True,
     )  # fmt: skip
     torch_threads: int = _setting(1, "threads torch may use", "int", minimum=1, managed=True)
+    sparse_inputs: str = _setting(
+        "auto", "first layers on the non-zero inputs only, with an exact lazy RMSprop: auto "
+        "(where measured faster: 256+ inputs into a hidden layer of 32+ units), on or off (the "
+        "dense network; the same numbers to float rounding)", "str", choices=("auto", "on", "off"),
+    )  # fmt: skip
     device: str = _setting("cpu", "torch device of the networks: cpu, or cuda (cuda:N) where "
                            "torch sees a GPU", "str")  # fmt: skip
     log_dir: str = _setting("runs", "folder of run folders", "str", managed=True)

@@ -37,7 +37,8 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.dqn.policies import DQNPolicy
 
 from .config import LOSSES
-from .replay import LearnerReplayBuffer
+from .lazy_rmsprop import LazyRMSprop, column_major_
+from .replay import LearnerReplayBuffer, SparseInputs
 from .seed_batch import (
     SeedBatchedDQNPolicy,
     seed_optimizer_state,
@@ -61,6 +62,12 @@ class NextStepDQN(DQN):
         Seed k's networks are initialised from ``seeds[k]`` alone, exactly as SB3's
         ``MlpPolicy`` is by ``DQN(..., seed=seeds[k])`` (see
         :mod:`~sb3_sigma.learning.seed_batch`).
+    :param sparse_inputs: ``"off"`` (dense minibatches, the default), ``"on"`` (each seed's
+        touched input columns only, :class:`~sb3_sigma.learning.replay.SparseInputs`) or
+        ``"auto"`` (sparse where measured faster, see :attr:`uses_sparse_inputs`). Either gives
+        the dense numbers to float rounding; it is not saved (a loaded learner is ``"off"``).
+    :param lazy_rmsprop: on the sparse path, step torch's RMSprop lazily
+        (:class:`~sb3_sigma.learning.lazy_rmsprop.LazyRMSprop`, the same state dict).
     :param kwargs: passed to SB3's ``DQN``: the settings :meth:`train` uses (learning_rate,
         batch_size, gamma, max_grad_norm, policy_kwargs, seed, device) and
         ``replay_buffer_kwargs`` for :class:`~sb3_sigma.learning.replay.LearnerReplayBuffer`.
@@ -82,10 +89,15 @@ class NextStepDQN(DQN):
         loss: str = "mse",
         n_seeds: int | None = None,
         seeds: Sequence[int] | None = None,
+        sparse_inputs: str = "off",
+        lazy_rmsprop: bool = True,
         **kwargs,
     ) -> None:
         kwargs.setdefault("replay_buffer_class", LearnerReplayBuffer)
+        if sparse_inputs not in SPARSE_MODES:
+            raise ValueError(f"sparse_inputs must be one of {SPARSE_MODES}, got {sparse_inputs!r}")
         self.loss = loss
+        self.sparse_inputs, self.lazy_rmsprop = sparse_inputs, lazy_rmsprop
         self.successor: NextStepDQN | None = None
         if seeds is None and n_seeds is not None:
             if n_seeds < 1:
@@ -109,6 +121,41 @@ class NextStepDQN(DQN):
             seed = _drawn_seed() if self.seed is None else self.seed
             self.policy_kwargs = {**self.policy_kwargs, "seeds": [seed]}
         super()._setup_model()
+        self._install_lazy_rmsprop()
+
+    @property
+    def uses_sparse_inputs(self) -> bool:
+        """:meth:`train` builds its minibatches as :class:`~sb3_sigma.learning.replay.SparseInputs`
+        and steps the first layer on the touched columns only (``sparse_inputs``: ``"on"``, or
+        ``"auto"`` with at least :data:`SPARSE_MIN_INPUTS` inputs and a first layer of at
+        least :data:`SPARSE_MIN_HIDDEN` units; a minibatch touching more than
+        :data:`SPARSE_MAX_FRACTION` of the columns is still taken dense). CPU only."""
+        if not self.seed_batched or self.sparse_inputs == "off" or self.device.type != "cpu":
+            return False  # on a GPU the dense batched products are the fast path
+        first = self.policy.q_net.layers[0]
+        wide = first.in_features >= SPARSE_MIN_INPUTS and first.out_features >= SPARSE_MIN_HIDDEN
+        return self.sparse_inputs == "on" or wide
+
+    def _install_lazy_rmsprop(self) -> None:
+        """On the sparse path: store the first layers column-major and replace the policy's torch
+        ``RMSprop`` by :class:`LazyRMSprop` (the same settings and state; its state dict is
+        torch RMSprop's) where ``lazy_rmsprop`` and the settings allow."""
+        if not self.uses_sparse_inputs:
+            return
+        for network in (self.policy.q_net, self.policy.q_net_target):
+            column_major_(network.layers[0].weight)  # a column is then one contiguous row
+        optimizer = getattr(self.policy, "optimizer", None)
+        if not self.lazy_rmsprop or type(optimizer) is not th.optim.RMSprop:
+            return
+        group = optimizer.param_groups[0]
+        if len(optimizer.param_groups) != 1 or group["momentum"] or group["centered"]:
+            return
+        if group["weight_decay"] or group["capturable"] or group["differentiable"]:
+            return
+        settings = {key: value for key, value in group.items() if key != "params"}
+        lazy = LazyRMSprop(group["params"], lazy=[self.policy.q_net.layers[0].weight], **settings)
+        lazy.load_state_dict(optimizer.state_dict())
+        self.policy.optimizer = lazy
 
     @property
     def seed_batched(self) -> bool:
@@ -128,14 +175,19 @@ class NextStepDQN(DQN):
 
     def _excluded_save_params(self) -> list[str]:
         # The memory is the run's, not the model's: a loaded learner gets none.
-        excluded = ["successor", "replay_buffer_kwargs", "last_losses"]
+        excluded = ["successor", "replay_buffer_kwargs", "last_losses", "sparse_inputs"]
+        excluded.append("lazy_rmsprop")
         return [*super()._excluded_save_params(), *excluded]
 
     def q_values(self, observations: th.Tensor, target: bool = False) -> th.Tensor:
-        """Q-values of every seed, ``[K, B, in] -> [K, B, A]``, of the online network or (with
+        """Q-values of every seed, ``[K, B, in] -> [K, B, A]`` (or from
+        :class:`~sb3_sigma.learning.replay.SparseInputs`), of the online network or (with
         ``target``) of the target network. (An exported seed, :meth:`export_seed`, is for
         saving: load its zip with :meth:`load` to train or plan with it.)"""
-        return (self.q_net_target if target else self.q_net)(observations)
+        network = self.q_net_target if target else self.q_net
+        if isinstance(observations, SparseInputs):
+            return network.sparse_forward(observations.columns, observations.values)
+        return network(observations)
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         """``gradient_steps`` steps of the next-timestep TD loss (Eq. 4.2.1) for every seed.
@@ -156,9 +208,14 @@ class NextStepDQN(DQN):
             raise ValueError(
                 f"this learner has {n_seeds} seeds but its successor {self.successor.n_seeds}"
             )
+        sparse = self.uses_sparse_inputs and hasattr(self.replay_buffer, "sample_sparse")
+        first = self.policy.q_net.layers[0] if self.seed_batched else None
         losses = []
         for _ in range(gradient_steps):
-            batch = seed_major(self.replay_buffer.sample(batch_size))
+            if sparse:
+                batch = self.replay_buffer.sample_sparse(batch_size, SPARSE_MAX_FRACTION)
+            else:
+                batch = seed_major(self.replay_buffer.sample(batch_size))
             with th.no_grad():
                 if self.successor is None:
                     target = batch.rewards
@@ -166,7 +223,14 @@ class NextStepDQN(DQN):
                     next_q = self.successor.q_values(batch.next_observations, target=True)
                     next_q = next_q.max(dim=2)[0]
                     target = batch.rewards + (1 - batch.dones) * self.gamma * next_q[..., None]
-            q = th.gather(self.q_values(batch.observations), dim=2, index=batch.actions.long())
+            columns = None
+            if isinstance(batch.observations, SparseInputs):
+                columns, values = batch.observations.columns, batch.observations.values
+                weight = self.q_net.first_columns(columns).requires_grad_()
+                q_all = self.q_net.sparse_forward(columns, values, weight)
+            else:
+                q_all = self.q_values(batch.observations)
+            q = th.gather(q_all, dim=2, index=batch.actions.long())
             if n_seeds == 1:  # one fused reduction: the same bits as the sum of one mean
                 loss = loss_fn(q, target)
                 per_seed = loss.detach().reshape(1)
@@ -176,17 +240,35 @@ class NextStepDQN(DQN):
             self.policy.optimizer.zero_grad()
             loss.backward()
             if math.isfinite(self.max_grad_norm):
-                clip_grad_norm_per_seed_(self.policy.q_net.parameters(), self.max_grad_norm)
+                parameters = list(self.policy.q_net.parameters())
+                if columns is not None:  # the first weight's gradient is on its columns only
+                    parameters[0] = weight
+                clip_grad_norm_per_seed_(parameters, self.max_grad_norm)
+            if columns is not None:
+                self._set_first_layer_grad(first.weight, columns, weight.grad, batch.observations)
             self.policy.optimizer.step()
             losses.append(per_seed)
         self._n_updates += gradient_steps
         if not losses:
             self.last_losses = np.full(n_seeds, np.nan)
         elif len(losses) == 1:
-            self.last_losses = losses[0].numpy().astype(np.float64)
+            self.last_losses = losses[0].cpu().numpy().astype(np.float64)
         else:
-            self.last_losses = th.stack(losses).numpy().mean(axis=0, dtype=np.float64)
+            self.last_losses = th.stack(losses).cpu().numpy().mean(axis=0, dtype=np.float64)
         self.last_loss = float(self.last_losses[0] if n_seeds == 1 else self.last_losses.mean())
+
+    def _set_first_layer_grad(
+        self, parameter: th.Tensor, columns: th.Tensor, grad: th.Tensor, inputs: SparseInputs
+    ) -> None:
+        """Hand the first weight's gradient on ``columns`` to the optimizer: as column gradients
+        to :class:`LazyRMSprop`, else scattered into a dense gradient."""
+        optimizer = self.policy.optimizer
+        if isinstance(optimizer, LazyRMSprop):
+            optimizer.set_column_grad(parameter, columns, grad, inputs.valid)
+        else:
+            dense = th.zeros_like(parameter)
+            dense.scatter_(2, columns.unsqueeze(1).expand_as(grad), grad)
+            parameter.grad = dense
 
     @th.no_grad()
     def history_q_values(self, history_features: th.Tensor, context: th.Tensor) -> th.Tensor:
@@ -250,6 +332,7 @@ class NextStepDQN(DQN):
             self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs
         ).to(self.device)
         self._create_aliases()
+        self._install_lazy_rmsprop()
         self._set_policy_and_optimizer(lone.state_dict(), lone.optimizer.state_dict())
 
     def _set_policy_and_optimizer(self, policy: dict, optimizer: dict) -> None:
@@ -319,6 +402,17 @@ class NextStepDQN(DQN):
         else:
             super().save(path, exclude, include)
 
+
+#: ``sparse_inputs`` of :class:`NextStepDQN`: ``"auto"`` (sparse for wide inputs into a hidden
+#: layer), ``"on"``, ``"off"`` (always dense).
+SPARSE_MODES = ("auto", "on", "off")
+#: ``"auto"`` takes the sparse path from this many inputs and first-layer units on. Measured
+#: (benchmarks/td_step.py, one CPU thread, minibatch building included): at 2,602 inputs the
+#: sparse path with the lazy RMSprop is 2-4 times faster with 100 hidden units, and no faster
+#: for a linear network (3 units), where building the sparse minibatch costs what it saves.
+SPARSE_MIN_INPUTS, SPARSE_MIN_HIDDEN = 256, 32
+#: A minibatch touching more than this fraction of a learner's input columns is taken dense.
+SPARSE_MAX_FRACTION = 0.5
 
 #: The SB3 settings an exported seed takes from its batch.
 _EXPORTED_SETTINGS = (

@@ -85,6 +85,7 @@ def build_learners(
                     "MlpPolicy",
                     view,
                     loss=config.loss,
+                    sparse_inputs=config.sparse_inputs,
                     learning_rate=config.learning_rate,
                     batch_size=config.batch_size,
                     gamma=config.gamma,

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch as th
@@ -27,6 +28,35 @@ from stable_baselines3.common.buffers import BaseBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from ..core.inputs import InputLayout
+
+
+@dataclass(frozen=True)
+class SparseInputs:
+    """A minibatch's inputs ``[K, B, n_features]`` held as each seed's touched columns.
+
+    Seed k's minibatch is non-zero only in its columns ``columns[k, valid[k]]`` (distinct,
+    ascending); ``values[k, m, b]`` is the input of row b in column ``columns[k, m]``, feature-major
+    as :class:`~sb3_sigma.learning.seed_batch.BatchedLinear` takes it. Seeds touch different
+    numbers of columns, so each row of ``columns`` is padded to the longest with columns that seed
+    does not touch (``valid`` false, values zero).
+
+    :param columns: ``int64 [K, M]``.
+    :param values: ``float32 [K, M, B]``.
+    :param valid: ``bool [K, M]``.
+    :param n_features: the dense input size.
+    """
+
+    columns: th.Tensor
+    values: th.Tensor
+    valid: th.Tensor
+    n_features: int
+
+    def dense(self) -> th.Tensor:
+        """The dense inputs, ``float32 [K, B, n_features]``."""
+        K, M, B = self.values.shape
+        out = th.zeros(K, self.n_features, B, dtype=self.values.dtype)
+        out.scatter_(1, self.columns.unsqueeze(2).expand(K, M, B), self.values)
+        return out.transpose(1, 2).contiguous()
 
 
 class ContextColumn:
@@ -120,6 +150,37 @@ class ContextColumn:
             at = np.repeat(rows, [len(i) for _, i in parts])
             keep = index < width
             out[at[keep], index[keep]] = values[keep]
+
+    def nonzeros(self, slots: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The non-zero entries among the first ``width`` columns of the rows of ``slots``, as
+        ``(row, column, value)`` arrays (row: position in ``slots``), read from the sparse
+        entries directly (only dense rows are scanned)."""
+        pool_rows = self.slot_row[slots]
+        dense = np.flatnonzero(pool_rows >= 0)
+        rows = np.flatnonzero(pool_rows < 0)
+        parts = [(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32))]
+        if len(rows):  # each distinct entry read once, then repeated for its rows
+            distinct, of_row = np.unique(self.slot_entry[slots[rows]], return_inverse=True)
+            entries = [self.sparse[int(entry)] for entry in distinct]
+            lengths = np.array([len(i) for _, i in entries], dtype=np.int64)
+            starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+            row_lengths = lengths[of_row]
+            ends = np.cumsum(row_lengths)
+            at = np.repeat(rows, row_lengths)
+            take = np.arange(ends[-1]) + np.repeat(
+                starts[of_row] - (ends - row_lengths), row_lengths
+            )
+            index = np.concatenate([i for _, i in entries])[take]
+            values = np.concatenate([v for v, _ in entries])[take]
+            keep = index < width
+            if not keep.all():
+                at, index, values = at[keep], index[keep], values[keep]
+            parts.append((at, index, values))
+        if len(dense):
+            block = self.pool[pool_rows[dense], :width]
+            at, index = np.nonzero(block)
+            parts.append((dense[at], index, block[at, index]))
+        return tuple(np.concatenate(arrays) for arrays in zip(*parts, strict=True))
 
     @property
     def nbytes(self) -> int:
@@ -239,6 +300,55 @@ class EpisodeMemory:
             self.rules[layout.t].gather_into(ring, flat[:, layout.rule_columns])
         return flat.reshape(K, B, layout.input_size)
 
+    def sparse_inputs(
+        self, layout: InputLayout, slots: np.ndarray, max_fraction: float = 1.0
+    ) -> SparseInputs | None:
+        """The inputs of :meth:`inputs` as each seed's non-zero columns (:class:`SparseInputs`),
+        built from the stored sparse rows without forming the dense ``[K, B, input_size]``.
+
+        :param layout: the input layout of (agent, t).
+        :param slots: ``[K, B]``, one row of slots per seed.
+        :param max_fraction: ``None`` is returned instead when some seed's minibatch touches
+            more than this fraction of the input columns (the dense form is then cheaper).
+        """
+        K, B = slots.shape
+        n = layout.input_size
+        ring = self.ring_slots(slots)
+        histories = _flat(self.histories)[ring, layout.agent, layout.t]
+        table = layout.history_table[histories]
+        at, index = np.nonzero(table)
+        parts = [(at, index, table[at, index])]
+        for size, columns, offset in (
+            (layout.sigma_size, self.sigmas, layout.history_width),
+            (layout.rule_size, self.rules, layout.history_width + layout.sigma_size),
+        ):
+            if size:
+                at, index, values = columns[layout.t].nonzeros(ring, size)
+                parts.append((at, index + offset, values))
+        at, index, values = (np.concatenate(arrays) for arrays in zip(*parts, strict=True))
+        seed = at // B
+        key = seed * n + index  # flat indices into [K, n]
+        touched = np.zeros(K * n, dtype=bool)
+        touched[key] = True
+        touched = touched.reshape(K, n)
+        counts = touched.sum(axis=1)
+        width = max(int(counts.max()), 1)
+        if width > max_fraction * n:
+            return None
+        # Seed k's touched columns go first (in order), then its untouched ones as padding.
+        rank = np.cumsum(touched, axis=1)
+        position = np.where(touched, rank - 1, counts[:, None] + np.arange(n) - rank)
+        ks, cs = np.nonzero(position < width)
+        column_of = np.empty((K, width), dtype=np.int64)
+        column_of[ks, position[ks, cs]] = cs
+        compact = np.zeros(K * width * B, dtype=np.float32)
+        compact[(seed * width + position.ravel()[key]) * B + (at - seed * B)] = values
+        compact = compact.reshape(K, width, B)
+        valid = np.arange(width) < counts[:, None]
+        return SparseInputs(
+            th.from_numpy(column_of), th.from_numpy(compact), th.from_numpy(valid), n
+        )
+
     @property
     def nbytes(self) -> int:
         """Bytes held by the stored episodes and contexts."""
@@ -311,30 +421,54 @@ class LearnerReplayBuffer(BaseBuffer):
 
     def sample(self, batch_size: int, env=None) -> ReplayBufferSamples:
         """A minibatch of every seed, ``[K, batch_size, ...]``."""
+        return self._get_samples(self._draw(batch_size))
+
+    def sample_sparse(self, batch_size: int, max_fraction: float = 1.0) -> ReplayBufferSamples:
+        """The minibatch :meth:`sample` would give (the same draws), with ``observations`` and
+        ``next_observations`` as :class:`SparseInputs` where no seed's minibatch touches more
+        than ``max_fraction`` of that input's columns, and as the dense ``[K, B, n]`` tensor
+        otherwise (always dense at the last step, where there is no next input)."""
+        slots = self._draw(batch_size)
+        memory, layout = self.memory, self.layout
+        obs = memory.sparse_inputs(layout, slots, max_fraction)
+        if obs is None:
+            obs = self.to_torch(memory.inputs(layout, slots))
+        next_obs = None
+        if self.next_layout is not None:
+            next_obs = memory.sparse_inputs(self.next_layout, slots, max_fraction)
+            if next_obs is None:
+                next_obs = self.to_torch(memory.inputs(self.next_layout, slots))
+        return self._get_samples(slots, obs, next_obs)
+
+    def _draw(self, batch_size: int) -> np.ndarray:
         size = self.size()
-        slots = np.stack([rng.integers(0, size, size=batch_size) for rng in self.rngs])
-        return self._get_samples(slots)
+        return np.stack([rng.integers(0, size, size=batch_size) for rng in self.rngs])
 
     def to_torch(self, array: np.ndarray, copy: bool = True) -> th.Tensor:
         """Never copies: every array of a sample is built fresh for that sample."""
         return super().to_torch(array, copy=False)
 
-    def _get_samples(self, batch_inds: np.ndarray, env=None) -> ReplayBufferSamples:
-        """The samples of ``batch_inds`` (``[K, B]`` slots), ``[K, B, ...]``."""
+    def _get_samples(
+        self, batch_inds: np.ndarray, obs=None, next_obs=None, env=None
+    ) -> ReplayBufferSamples:
+        """The samples of ``batch_inds`` (``[K, B]`` slots), ``[K, B, ...]`` (``obs`` and
+        ``next_obs``, when given, are the inputs already built)."""
         memory, layout = self.memory, self.layout
         i, t, shape = layout.agent, layout.t, (*batch_inds.shape, 1)
         ring = memory.ring_slots(batch_inds)
-        obs = memory.inputs(layout, batch_inds)
+        if obs is None:
+            obs = self.to_torch(memory.inputs(layout, batch_inds))
         if self.next_layout is None:
-            next_obs = np.zeros(shape, dtype=np.float32)
+            next_obs = self.to_torch(np.zeros(shape, dtype=np.float32))
             dones = np.ones(shape, dtype=np.float32)
         else:
-            next_obs = memory.inputs(self.next_layout, batch_inds)
+            if next_obs is None:
+                next_obs = self.to_torch(memory.inputs(self.next_layout, batch_inds))
             dones = np.zeros(shape, dtype=np.float32)
         return ReplayBufferSamples(
-            observations=self.to_torch(obs),
+            observations=obs,
             actions=self.to_torch(_flat(memory.actions)[ring, i, t].reshape(shape)),
-            next_observations=self.to_torch(next_obs),
+            next_observations=next_obs,
             dones=self.to_torch(dones),
             rewards=self.to_torch(_flat(memory.rewards)[ring, t].reshape(shape)),
             discounts=None,

@@ -148,6 +148,35 @@ class SeedBatchedQNetwork(BasePolicy):
             columns = self.layers[j](columns)
         return columns
 
+    def first_columns(self, columns: th.Tensor) -> th.Tensor:
+        """The first layer's weight on each seed's ``columns`` (``int64 [K, M]``), a detached
+        copy ``[K, out, M]``."""
+        weight = self.layers[0].weight.detach()
+        K, n_out, n_in = weight.shape
+        transposed = weight.transpose(1, 2)
+        if not transposed.is_contiguous():
+            return weight.gather(2, columns.unsqueeze(1).expand(-1, n_out, -1))
+        rows = (th.arange(K).unsqueeze(1) * n_in + columns).reshape(-1)
+        picked = transposed.view(-1, n_out).index_select(0, rows)  # column-major: one row each
+        return picked.view(K, -1, n_out).transpose(1, 2)
+
+    def sparse_forward(
+        self, columns: th.Tensor, values: th.Tensor, weight: th.Tensor | None = None
+    ) -> th.Tensor:
+        """Q-values ``[K, B, A]`` of inputs that are zero outside each seed's ``columns``: the
+        dense network's, with the first layer multiplying only those columns
+        (:class:`~sb3_sigma.learning.replay.SparseInputs`).
+
+        :param columns: ``int64 [K, M]``, distinct per seed.
+        :param values: the inputs in those columns, feature-major, ``[K, M, B]``.
+        :param weight: the first layer's weight on ``columns`` (:meth:`first_columns`); pass a
+            leaf that requires grad to get the weight's gradient on those columns only.
+        """
+        if weight is None:
+            weight = self.first_columns(columns)
+        hidden = th.baddbmm(self.layers[0].bias.unsqueeze(2), weight, values)
+        return self.column_forward(hidden, 1).transpose(1, 2)
+
     def history_q_values(self, history_features: th.Tensor, context: th.Tensor) -> th.Tensor:
         """Q-values of every history for every seed, the first layer split into its history
         columns and its context columns, so each seed's context is multiplied once, not once per
@@ -174,7 +203,8 @@ class SeedBatchedQNetwork(BasePolicy):
         (``q_net.0.weight``, ``q_net.0.bias``, ``q_net.2.weight``, ...)."""
         state = {}
         for j, layer in enumerate(self.layers):
-            state[f"q_net.{2 * j}.weight"] = layer.weight[k].detach().clone()
+            weight = layer.weight[k].detach()
+            state[f"q_net.{2 * j}.weight"] = weight.clone(memory_format=th.contiguous_format)
             state[f"q_net.{2 * j}.bias"] = layer.bias[k].detach().clone()
         return state
 
@@ -253,7 +283,9 @@ def seed_optimizer_state(state: dict[str, Any], k: int) -> dict[str, Any]:
     """Seed ``k``'s part of the state dict of an optimizer over stacked ``[K, ...]`` parameters
     (as that optimizer over seed k's parameters alone would hold it): every per-parameter tensor
     is sliced, scalars such as RMSprop's ``step`` are copied."""
-    return _map_optimizer_state(state, lambda value: value[k].clone())
+    return _map_optimizer_state(
+        state, lambda value: value[k].clone(memory_format=th.contiguous_format)
+    )
 
 
 def stacked_optimizer_state(state: dict[str, Any]) -> dict[str, Any]:

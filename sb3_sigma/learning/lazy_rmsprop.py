@@ -1,0 +1,207 @@
+"""An exact lazy RMSprop: torch's RMSprop, except that a stacked weight's columns (input features)
+with no gradient in a step are not visited.
+
+For a weight ``W [K, out, in]`` (K seeds' first layers, see
+:mod:`~sb3_sigma.learning.seed_batch`) a column ``W[k, :, c]`` whose input is zero in every row
+of seed k's minibatch has a zero gradient, and dense RMSprop (no momentum, not centered, no weight
+decay) then only decays its square average, ``v <- alpha v``, and leaves the weight where it is
+(``w - lr * 0 / (sqrt(v) + eps) = w``). :class:`LazyRMSprop` records, per seed and column, the
+step at which ``v`` was last brought up to date and applies the ``k`` missed decays at once,
+``v <- alpha^k v``, when the column next has a gradient or when the state is read
+(:meth:`LazyRMSprop.state_dict`, which is what saving, exporting a seed and checkpoints call), so
+its state is always that of torch's RMSprop to float rounding (``alpha^k`` is one rounding where
+the dense optimizer makes k). A column that has a gradient in every step is updated bitwise as
+by torch's RMSprop, and every parameter without a column gradient is stepped by torch's RMSprop
+itself.
+
+Each seed's columns are its own (``columns [K, M]``), so a seed's numbers never depend on the
+columns its batch companions touch: a padding column (``valid`` false) is left exactly as it was.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import torch as th
+from torch import nn
+
+
+class LazyRMSprop(th.optim.RMSprop):
+    """torch's ``RMSprop`` whose ``lazy`` parameters can take a gradient on some columns only
+    (:meth:`set_column_grad`); its ``state_dict`` is exactly torch RMSprop's.
+
+    :param params: the parameters (as torch's ``RMSprop``).
+    :param lazy: parameters ``[K, out, in]`` whose columns (last dimension, per seed) may be
+        stepped lazily; they must be among ``params``.
+    :param kwargs: torch ``RMSprop``'s settings. Lazy parameters need ``momentum = 0``,
+        ``centered = False`` and ``weight_decay = 0`` (under either a zero gradient moves the
+        weight) and neither ``capturable`` nor ``differentiable``.
+    """
+
+    def __init__(self, params: Iterable, lazy: Iterable[nn.Parameter] = (), **kwargs) -> None:
+        super().__init__(params, **kwargs)
+        self._lazy: dict[th.Tensor, th.Tensor] = {}  # parameter -> last up-to-date step [K, in]
+        self._group_of: dict[th.Tensor, dict] = {}
+        self._column_grads: dict[th.Tensor, tuple[th.Tensor, th.Tensor, th.Tensor | None]] = {}
+        for parameter in lazy:
+            group = next((g for g in self.param_groups if _holds(g, parameter)), None)
+            if group is None:
+                raise ValueError("a lazy parameter must be one of the optimizer's parameters")
+            if group["momentum"] or group["centered"] or group["weight_decay"]:
+                raise ValueError(
+                    "a lazy RMSprop parameter needs momentum 0, centered False and weight_decay 0"
+                )
+            if group["capturable"] or group["differentiable"]:
+                raise ValueError("a lazy RMSprop parameter cannot be capturable or differentiable")
+            if parameter.dim() != 3 or not is_column_major(parameter):
+                raise ValueError(
+                    "a lazy parameter is [K, out, in] stored column-major (column_major_)"
+                )
+            self._group_of[parameter] = group
+            self._lazy[parameter] = th.zeros(
+                parameter.shape[0], parameter.shape[2], dtype=th.int64, device=parameter.device
+            )
+
+    def set_column_grad(
+        self,
+        parameter: nn.Parameter,
+        columns: th.Tensor,
+        grad: th.Tensor,
+        valid: th.Tensor | None = None,
+    ) -> None:
+        """Give the next :meth:`step` the gradient of ``parameter`` on some columns only; every
+        other column's gradient is zero. ``parameter.grad`` must then be ``None``.
+
+        :param parameter: a lazy parameter ``[K, out, in]``.
+        :param columns: per seed, distinct column indices, ``int64 [K, M]``.
+        :param grad: the gradient on those columns, ``[K, out, M]``.
+        :param valid: ``bool [K, M]``: false marks a padding column, whose gradient must be zero
+            and which is left untouched (``None``: all are valid).
+        """
+        if parameter not in self._lazy:
+            raise ValueError("not a lazy parameter of this optimizer")
+        self._column_grads[parameter] = (columns, grad, valid)
+
+    @th.no_grad()
+    def step(self, closure=None):
+        """One RMSprop step: column gradients lazily, every other gradient by torch's RMSprop."""
+        loss = None
+        if closure is not None:
+            with th.enable_grad():
+                loss = closure()
+        dense_lazy = [p for p in self._lazy if p.grad is not None]
+        for parameter in dense_lazy:
+            if parameter in self._column_grads:
+                raise ValueError("a lazy parameter has both a dense and a column gradient")
+            self._flush(parameter)
+        column_grads, self._column_grads = self._column_grads, {}
+        for parameter, (columns, grad, valid) in column_grads.items():
+            self._column_step(parameter, columns, grad, valid)
+        super().step()
+        for parameter in dense_lazy:
+            self._lazy[parameter].fill_(self._clock(parameter))
+        return loss
+
+    def _state(self, parameter: th.Tensor) -> dict:
+        state = self.state[parameter]
+        if len(state) == 0:  # as torch's RMSprop initialises it
+            state["step"] = th.zeros((), dtype=th.get_default_dtype())
+            state["square_avg"] = th.zeros_like(parameter, memory_format=th.preserve_format)
+        elif not is_column_major(state["square_avg"]):  # loaded from a row-major state
+            state["square_avg"] = th.empty_like(parameter).copy_(state["square_avg"])
+        return state
+
+    def _clock(self, parameter: th.Tensor) -> int:
+        state = self.state[parameter]
+        return int(state["step"]) if len(state) else 0
+
+    def _column_step(
+        self,
+        parameter: th.Tensor,
+        columns: th.Tensor,
+        grad: th.Tensor,
+        valid: th.Tensor | None,
+    ) -> None:
+        group = self._group_of[parameter]
+        alpha, eps, lr = group["alpha"], group["eps"], group["lr"]
+        state = self._state(parameter)
+        clock, last = int(state["step"]), self._lazy[parameter]
+        K, n_out, n_in = parameter.shape
+        # Seed k's column c is row k * in + c of the [K * in, out] view (column-major storage).
+        rows = (th.arange(K).unsqueeze(1) * n_in + columns).reshape(-1)
+        grad = grad.transpose(1, 2).reshape(-1, n_out)
+        if valid is not None:  # padding columns are not visited at all
+            keep = valid.reshape(-1).nonzero().squeeze(1)
+            rows, grad = rows.index_select(0, keep), grad.index_select(0, keep)
+        if group["maximize"]:
+            grad = -grad
+        square_avg, weight = _rows(state["square_avg"]), _rows(parameter)
+        last = last.view(-1)
+        v = square_avg.index_select(0, rows)
+        v.mul_(_decay(alpha, clock - last.index_select(0, rows), v.dtype).unsqueeze(1))
+        v.mul_(alpha).addcmul_(grad, grad, value=1 - alpha)  # torch's update from here on
+        w = weight.index_select(0, rows)
+        w.addcdiv_(grad, v.sqrt().add_(eps), value=-lr)
+        square_avg.index_copy_(0, rows, v)
+        weight.index_copy_(0, rows, w)
+        last.index_fill_(0, rows, clock + 1)
+        state["step"] += 1
+
+    def _flush(self, parameter: th.Tensor) -> None:
+        """Apply every missed decay of ``parameter`` (its state is then torch RMSprop's)."""
+        state = self.state[parameter]
+        if len(state) == 0:
+            return
+        last, clock = self._lazy[parameter], int(state["step"])
+        lag = clock - last
+        if bool((lag > 0).any()):
+            square_avg = self._state(parameter)["square_avg"]
+            square_avg.mul_(
+                _decay(self._group_of[parameter]["alpha"], lag, square_avg.dtype)[:, None]
+            )
+        last.fill_(clock)
+
+    def flush(self) -> None:
+        """Apply every missed decay: the state is then exactly what it is read as."""
+        for parameter in self._lazy:
+            self._flush(parameter)
+
+    def state_dict(self) -> dict:
+        """torch RMSprop's state dict (after :meth:`flush`: nothing is left pending, so a run
+        continues from it, or from the state it was saved as, in exactly the same way)."""
+        self.flush()
+        return super().state_dict()
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        """torch RMSprop's ``load_state_dict``; the loaded state has nothing pending."""
+        super().load_state_dict(state_dict)
+        for parameter, last in self._lazy.items():
+            last.fill_(self._clock(parameter))
+
+
+def column_major_(parameter: nn.Parameter) -> nn.Parameter:
+    """Store a ``[K, out, in]`` parameter column-major (as ``[K, in, out]`` transposed), in
+    place, keeping its values: then seed k's column c is one contiguous row, which is what a
+    lazy step gathers and writes back. Its gradient and optimizer state take the same layout."""
+    if not is_column_major(parameter):
+        parameter.data = parameter.data.transpose(1, 2).contiguous().transpose(1, 2)
+    return parameter
+
+
+def is_column_major(tensor: th.Tensor) -> bool:
+    """``tensor [K, out, in]`` is stored as ``[K, in, out]`` transposed."""
+    return tensor.transpose(1, 2).is_contiguous()
+
+
+def _rows(tensor: th.Tensor) -> th.Tensor:
+    """A column-major ``[K, out, in]`` tensor as its ``[K * in, out]`` rows (a view)."""
+    return tensor.transpose(1, 2).view(-1, tensor.shape[1])
+
+
+def _holds(group: dict, parameter: th.Tensor) -> bool:
+    return any(p is parameter for p in group["params"])
+
+
+def _decay(alpha: float, lag: th.Tensor, dtype: th.dtype) -> th.Tensor:
+    """``alpha ** lag``, computed in float64 and rounded once."""
+    return th.pow(th.tensor(alpha, dtype=th.float64), lag.to(th.float64)).to(dtype)

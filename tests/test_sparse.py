@@ -1,0 +1,258 @@
+"""Sparse sigma: the first layer on each seed's touched columns only, and the exact lazy RMSprop.
+
+Both give the dense network and torch's RMSprop to float rounding. The timing of dense against
+sparse (not a test) is ``python benchmarks/td_step.py``.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import DQN
+
+from sb3_sigma.learning.config import RunConfig
+from sb3_sigma.learning.dqn import SPARSE_MIN_HIDDEN, SPARSE_MIN_INPUTS, NextStepDQN
+from sb3_sigma.learning.lazy_rmsprop import LazyRMSprop, column_major_, is_column_major
+from sb3_sigma.learning.replay import EpisodeMemory
+from sb3_sigma.learning.trainer import Trainer
+
+BATCH, RTOL = 16, 1e-5
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A real sigma-delta run's memory (Dec-Tiger h = 3: sigma_2 has 2,592 entries, 32 of
+    them non-zero under deterministic rules) and its layouts."""
+    config = RunConfig(
+        horizon=3, learner="sigma-delta", exploration="sequenced", iterations=10,
+        buffer_size=200, learning_starts=200, batch_size=8, progress=False, seed=3,
+    )  # fmt: skip
+    trainer = Trainer(config, tmp_path_factory.mktemp("run"))
+    for _ in range(200):
+        trainer.run_iteration()
+    return trainer.memory, trainer.layouts
+
+
+def reordered(source: EpisodeMemory, orders: list[np.ndarray]) -> EpisodeMemory:
+    """A memory of ``len(orders)`` seeds whose seed k holds the source's episodes in
+    ``orders[k]``."""
+    n_agents, horizon = source.histories.shape[2:]
+    memory = EpisodeMemory(
+        source.capacity, n_agents, horizon, [c.size for c in source.sigmas],
+        [c.size for c in source.rules], n_seeds=len(orders),
+    )  # fmt: skip
+    for e in range(len(orders[0])):
+        picks = np.array([order[e] for order in orders])
+        memory.add(
+            source.histories[0, picks], source.actions[0, picks], source.rewards[0, picks],
+            [c.gather(picks) for c in source.sigmas], [c.gather(picks) for c in source.rules],
+        )  # fmt: skip
+    return memory
+
+
+@pytest.fixture(scope="module")
+def memory(run):
+    source, _ = run
+    rng = np.random.default_rng(0)
+    return reordered(source, [rng.permutation(source.size) for _ in range(3)])
+
+
+class Spaces(gym.Env):
+    def __init__(self, n_inputs: int) -> None:
+        self.observation_space = spaces.Box(0.0, 1.0, (n_inputs,), np.float32)
+        self.action_space = spaces.Discrete(3)
+
+
+def chain(memory, layouts, mode, seeds=(1, 2, 3), hidden=16, i=1, t=1, sampling=(7, 8, 9)):
+    """Learner (i, t) on ``memory`` and its successor (i, t+1), with ``sparse_inputs=mode``."""
+
+    def learner(t, seeds):
+        return NextStepDQN(
+            "MlpPolicy", Spaces(layouts[i][t].input_size), seeds=seeds, sparse_inputs=mode,
+            learning_rate=1e-3, gamma=1.0, max_grad_norm=1.0, batch_size=BATCH, device="cpu",
+            policy_kwargs={"net_arch": [hidden] if hidden else [],
+                           "optimizer_class": th.optim.RMSprop},
+            replay_buffer_kwargs={
+                "memory": memory, "layout": layouts[i][t],
+                "next_layout": layouts[i][t + 1] if t + 1 < len(layouts[i]) else None,
+                "seeds": list(sampling),
+            },
+        )  # fmt: skip
+
+    head, tail = learner(t, list(seeds)), learner(t + 1, [s + 100 for s in seeds])
+    head.successor = tail
+    return head, tail
+
+
+def train(head, tail, steps):
+    for _ in range(steps):
+        tail.train(1, BATCH)
+        head.train(1, BATCH)
+
+
+def assert_close_states(a: NextStepDQN, b: NextStepDQN, rtol=RTOL) -> None:
+    for x, y in zip(a.policy.q_net.parameters(), b.policy.q_net.parameters(), strict=True):
+        th.testing.assert_close(x, y, rtol=rtol, atol=rtol * float(x.detach().abs().max()))
+    sa, sb = a.policy.optimizer.state_dict(), b.policy.optimizer.state_dict()
+    assert sa["param_groups"] == sb["param_groups"]
+    for index, entry in sa["state"].items():
+        assert float(entry["step"]) == float(sb["state"][index]["step"])
+        v, w = entry["square_avg"], sb["state"][index]["square_avg"]
+        th.testing.assert_close(v, w, rtol=rtol, atol=rtol * float(v.abs().max()))
+
+
+def test_sparse_inputs_are_the_dense_inputs(memory, run):
+    _, layouts = run
+    slots = np.random.default_rng(1).integers(0, memory.size, (3, 50))
+    for chain_ in layouts:
+        for layout in chain_:
+            sparse = memory.sparse_inputs(layout, slots)
+            dense = th.from_numpy(memory.inputs(layout, slots))
+            assert th.equal(sparse.dense(), dense)
+            for k in range(3):  # distinct columns, the touched ones first and in order
+                columns = sparse.columns[k]
+                assert len(set(columns.tolist())) == len(columns)
+                touched = th.nonzero(dense[k].abs().sum(0)).squeeze(1)
+                assert th.equal(columns[sparse.valid[k]], touched)
+    layout = layouts[1][2]  # 2,710 inputs: the minibatch touches few of them
+    assert memory.sparse_inputs(layout, slots).columns.shape[1] < layout.input_size / 4
+
+
+@pytest.mark.parametrize("hidden", [0, 16])
+def test_sparse_training_gives_the_dense_numbers(memory, run, hidden):
+    _, layouts = run
+    dense, sparse = (chain(memory, layouts, mode, hidden=hidden) for mode in ("off", "on"))
+    assert type(dense[0].policy.optimizer) is th.optim.RMSprop
+    assert isinstance(sparse[0].policy.optimizer, LazyRMSprop)
+    train(*dense, 100)
+    train(*sparse, 100)
+    for a, b in zip(dense, sparse, strict=True):
+        assert_close_states(a, b)
+        np.testing.assert_allclose(a.last_losses, b.last_losses, rtol=RTOL)
+
+
+def test_sparse_with_plain_rmsprop_gives_the_dense_numbers(memory, run):
+    _, layouts = run
+    dense = chain(memory, layouts, "off")
+    plain = chain(memory, layouts, "on")
+    for learner in plain:  # the sparse path, the first weight's gradient made dense
+        learner.lazy_rmsprop = False
+        learner._setup_model()
+    assert type(plain[0].policy.optimizer) is th.optim.RMSprop
+    train(*dense, 30)
+    train(*plain, 30)
+    for a, b in zip(dense, plain, strict=True):
+        assert_close_states(a, b)
+
+
+def test_lazy_rmsprop_is_torch_rmsprop_with_untouched_columns():
+    K, n_out, n_in, steps = 3, 4, 40, 60
+    rng = np.random.default_rng(0)
+    start = th.from_numpy(rng.standard_normal((K, n_out, n_in)).astype(np.float32))
+    plain = th.nn.Parameter(start.clone())
+    lazy = column_major_(th.nn.Parameter(start.clone()))
+    dense_opt = th.optim.RMSprop([plain], lr=0.01)
+    lazy_opt = LazyRMSprop([lazy], lazy=[lazy], lr=0.01)
+    for step in range(steps):
+        width = int(rng.integers(1, 8))
+        columns = np.stack([rng.choice(n_in // 2, width, replace=False) for _ in range(K)])
+        columns = np.sort(columns, axis=1)
+        valid = rng.random((K, width)) < 0.8  # some padding columns (zero gradient)
+        grad = rng.standard_normal((K, n_out, width)).astype(np.float32) * valid[:, None]
+        columns, grad, valid = (th.from_numpy(x) for x in (columns, grad, valid))
+        full = th.zeros(K, n_out, n_in).scatter_(2, columns.unsqueeze(1).expand_as(grad), grad)
+        plain.grad = full
+        dense_opt.step()
+        if step % 10 == 9:  # now and then a dense gradient
+            lazy.grad = full.clone()
+        else:
+            lazy_opt.set_column_grad(lazy, columns, grad, valid)
+        lazy_opt.step()
+        lazy.grad = None
+        if step == steps // 2:  # reading the state mid-way changes nothing but rounding
+            lazy_opt.state_dict()
+    state, lazy_state = dense_opt.state_dict(), lazy_opt.state_dict()
+    th.testing.assert_close(lazy.detach(), plain.detach(), rtol=1e-6, atol=1e-7)
+    assert float(lazy_state["state"][0]["step"]) == steps
+    th.testing.assert_close(
+        lazy_state["state"][0]["square_avg"], state["state"][0]["square_avg"], rtol=1e-6, atol=0
+    )
+    assert lazy_state["param_groups"] == state["param_groups"]
+    untouched = lazy[:, :, n_in // 2 :]  # never had a gradient: never moved, v never set
+    assert th.equal(untouched, start[:, :, n_in // 2 :])
+    fresh = th.optim.RMSprop([th.nn.Parameter(start.clone())], lr=0.01)
+    fresh.load_state_dict(lazy_state)  # a standard torch RMSprop state
+
+
+def test_lazy_rmsprop_refuses_what_it_cannot_do_exactly():
+    weight = column_major_(th.nn.Parameter(th.zeros(2, 3, 4)))
+    assert is_column_major(weight)
+    with pytest.raises(ValueError, match="momentum"):
+        LazyRMSprop([weight], lazy=[weight], momentum=0.9)
+    with pytest.raises(ValueError, match="column-major"):
+        row_major = th.nn.Parameter(th.zeros(2, 3, 4))
+        LazyRMSprop([row_major], lazy=[row_major])
+
+
+def test_a_seed_does_not_depend_on_its_companions_on_the_sparse_path(run):
+    source, layouts = run
+    rng = np.random.default_rng(2)
+    orders = [rng.permutation(source.size) for _ in range(3)]
+    batch = chain(reordered(source, orders), layouts, "on", seeds=(1, 2, 3), sampling=(7, 8, 9))
+    alone = chain(reordered(source, orders[1:2]), layouts, "on", seeds=(2,), sampling=(8,))
+    train(*batch, 40)
+    train(*alone, 40)
+    for together, lone in zip(batch, alone, strict=True):
+        for x, y in zip(
+            together.policy.q_net.parameters(), lone.policy.q_net.parameters(), strict=True
+        ):
+            th.testing.assert_close(
+                x[1], y[0], rtol=1e-6, atol=1e-6 * float(y.detach().abs().max())
+            )
+        np.testing.assert_allclose(together.last_losses[1], lone.last_losses[0], rtol=1e-6)
+        seed = together.export_seed(1).policy.optimizer.state_dict()["state"]
+        own = lone.export_seed(0).policy.optimizer.state_dict()["state"]
+        for index, entry in own.items():
+            v = entry["square_avg"]
+            th.testing.assert_close(seed[index]["square_avg"], v, rtol=1e-6, atol=0)
+
+
+def test_save_and_load_round_trip_on_the_sparse_path(run, tmp_path):
+    source, layouts = run
+    one = reordered(source, [np.arange(source.size)])
+    _, tail = chain(one, layouts, "on", seeds=(5,), sampling=(11,), hidden=100)
+    _, dense = chain(one, layouts, "off", seeds=(5,), sampling=(11,), hidden=100)
+    tail.train(30, BATCH)  # the last step's learner: 2,710 inputs
+    dense.train(30, BATCH)
+    tail.save(tmp_path / "tail.zip")
+    stock = DQN.load(tmp_path / "tail.zip", device="cpu")  # SB3's own MlpPolicy and RMSprop
+    assert type(stock.policy.optimizer) is th.optim.RMSprop
+    for a, b in zip(stock.q_net.parameters(), dense.policy.q_net.parameters(), strict=True):
+        th.testing.assert_close(a, b[0], rtol=RTOL, atol=RTOL * float(b.detach().abs().max()))
+    stock_state = stock.policy.optimizer.state_dict()["state"]
+    for index, entry in dense.policy.optimizer.state_dict()["state"].items():
+        v = entry["square_avg"][0]
+        th.testing.assert_close(stock_state[index]["square_avg"], v, rtol=RTOL, atol=0)
+    loaded = NextStepDQN.load(tmp_path / "tail.zip", device="cpu", sparse_inputs="on")
+    assert loaded.uses_sparse_inputs and isinstance(loaded.policy.optimizer, LazyRMSprop)
+    loaded.replay_buffer = tail.replay_buffer
+    sampling = tail.replay_buffer.state_dict()
+    tail.train(5, BATCH)
+    tail.replay_buffer.load_state_dict(sampling)
+    loaded.train(5, BATCH)  # continues exactly as the learner that was saved
+    for a, b in zip(tail.policy.q_net.parameters(), loaded.policy.q_net.parameters(), strict=True):
+        assert th.equal(a, b)
+    assert_close_states(tail, loaded, rtol=0)
+
+
+def test_auto_takes_the_sparse_path_for_wide_inputs_into_a_hidden_layer(memory, run):
+    _, layouts = run
+    assert layouts[1][1].input_size < SPARSE_MIN_INPUTS <= layouts[1][2].input_size
+    head, tail = chain(memory, layouts, "auto", hidden=SPARSE_MIN_HIDDEN)
+    assert not head.uses_sparse_inputs and type(head.policy.optimizer) is th.optim.RMSprop
+    assert tail.uses_sparse_inputs and isinstance(tail.policy.optimizer, LazyRMSprop)
+    _, linear = chain(memory, layouts, "auto", hidden=0)
+    assert not linear.uses_sparse_inputs
