@@ -2,6 +2,7 @@
 
     python benchmarks/speed.py            # thesis size: memory 20,000 per learner (about 40 min)
     python benchmarks/speed.py --quick    # memory 500, a few hundred iterations (under 3 min)
+    python benchmarks/speed.py --seeds 1,10,50   # K seeds per process (issue 9, about 15 min)
 
 Every configuration runs in its own process (so its peak resident memory is its own): it trains
 Dec-Tiger with the thesis's settings (small net unless stated, batch 50, learning starts 5,000,
@@ -12,6 +13,13 @@ reconstruction, sigma, the simulator, building minibatches from the replay memor
 the peak resident memory and the bytes held by the replay memory, then the target ratios. All
 figures come from the same run on the same machine, so compare them with each other; the thesis
 column is their machine.
+
+With ``--seeds``, every configuration of issue 9 runs once per K (each in its own process): it
+trains K seeds at once until learning starts (5,000 episodes), then times ``--measure`` more
+iterations. It reports ms per seed-iteration, the speed-up over K = 1 measured in the same run,
+the peak resident memory, and the shares of an iteration (planning, simulation, memory, minibatch
+building, gradient steps, and the evaluation every 1,000 iterations, timed once and spread over
+them), then the targets.
 """
 
 from __future__ import annotations
@@ -108,6 +116,146 @@ def measure(settings: dict, buffer_size: int, learning_starts: int, iterations: 
     }
 
 
+#: The configurations of issue 9's targets (Dec-Tiger h=3) and its ms per seed-iteration
+#: target at K = 50; then the memory targets at h=4, K = 10.
+SEEDED = [
+    ({"learner": "idqn", "horizon": 3, "exploration": "individual-actions"}, 0.1),
+    ({"learner": "sigma", "horizon": 3, "exploration": "individual-rules"}, 0.1),
+    ({"learner": "sigma-delta", "horizon": 3, "exploration": "sequenced"}, 0.1),
+    ({"learner": "sigma-delta", "horizon": 3, "exploration": "sequenced", "net": "large"}, 0.5),
+    ({"learner": "sigma", "horizon": 3, "exploration": "individual-actions"}, 0.5),
+]
+SEEDED_MEMORY = [
+    {"learner": "sigma-delta", "horizon": 4, "exploration": "sequenced"},
+    {"learner": "sigma-delta", "horizon": 4, "exploration": "sequenced", "statistic": "oh"},
+]
+SHARES = ("planning", "simulation", "memory", "minibatches", "gradient steps", "evaluation")
+
+
+def measure_seeds(settings: dict, n_seeds: int, learning_starts: int, iterations: int) -> dict:
+    """Run in the child process: K seeds at once until learning starts, then time
+    ``iterations`` and one evaluation."""
+    from sb3_sigma.learning import trainer as trainer_module
+    from sb3_sigma.learning.config import RunConfig
+    from sb3_sigma.learning.dqn import NextStepDQN
+    from sb3_sigma.learning.replay import EpisodeMemory, LearnerReplayBuffer
+    from sb3_sigma.learning.trainer import Trainer
+
+    clock = dict.fromkeys(("planning", "simulation", "memory", "minibatches", "train"), 0.0)
+
+    def timed(function, key):
+        def wrapper(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                clock[key] += time.perf_counter() - start
+
+        return wrapper
+
+    trainer_module.plan_episode = timed(trainer_module.plan_episode, "planning")
+    Trainer._simulate = timed(Trainer._simulate, "simulation")
+    EpisodeMemory.add = timed(EpisodeMemory.add, "memory")
+    LearnerReplayBuffer.sample = timed(LearnerReplayBuffer.sample, "minibatches")
+    NextStepDQN.train = timed(NextStepDQN.train, "train")
+    config = RunConfig(
+        **{"net": "small", **settings}, buffer_size=20_000, learning_starts=learning_starts,
+        progress=False,
+    )  # fmt: skip
+    with tempfile.TemporaryDirectory() as folder:
+        trainer = Trainer(config, Path(folder) / "batch", seeds=range(n_seeds))
+        while trainer.memory.size < learning_starts:
+            trainer.run_iteration()
+        clock.update(dict.fromkeys(clock, 0.0))
+        start = time.perf_counter()
+        for _ in range(iterations):
+            trainer.run_iteration()
+        total = time.perf_counter() - start
+        start = time.perf_counter()
+        trainer.evaluate(config.eval_episodes)
+        evaluation = (time.perf_counter() - start) * iterations / config.eval_interval
+    total += evaluation
+    parts = {
+        "planning": clock["planning"],
+        "simulation": clock["simulation"],
+        "memory": clock["memory"],
+        "minibatches": clock["minibatches"],
+        "gradient steps": clock["train"] - clock["minibatches"],
+        "evaluation": evaluation,
+    }
+    return {
+        "label": label(settings),
+        **settings,
+        "seeds": n_seeds,
+        "ms_per_seed_iteration": 1000 * total / (iterations * n_seeds),
+        "ms_per_iteration": 1000 * total / iterations,
+        "shares": {name: value / total for name, value in parts.items()},
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def print_seed_report(rows: list[dict], args: argparse.Namespace) -> None:
+    print(f"\nDec-Tiger, K seeds per process, learning starts {args.learning_starts}, memory "
+          f"20,000, {args.measure} timed iterations, torch threads 1\n")  # fmt: skip
+    print("| configuration | K | ms / iteration | ms / seed-iteration | speed-up over K = 1 | "
+          "peak RSS MB | " + " | ".join(SHARES) + " |")  # fmt: skip
+    print("|" + "---|" * (6 + len(SHARES)))
+    alone = {row["label"]: row for row in rows if row.get("seeds") == 1 and "error" not in row}
+    for row in rows:
+        if "error" in row:
+            print(f"| {row['label']} | {row['seeds']} | failed: {row['error'].splitlines()[-1]} |")
+            continue
+        base = alone.get(row["label"])
+        speedup = (
+            f"{base['ms_per_seed_iteration'] / row['ms_per_seed_iteration']:.1f}" if base else ""
+        )
+        shares = " | ".join(f"{row['shares'][name]:.0%}" for name in SHARES)
+        print(
+            f"| {row['label']} | {row['seeds']} | {row['ms_per_iteration']:.2f} | "
+            f"{row['ms_per_seed_iteration']:.3f} | {speedup} | {row['peak_rss_mb']:.0f} | "
+            f"{shares} |"
+        )
+    print("\nTargets (issue 9):")
+    largest = max(args.seeds)
+    for settings, target in SEEDED:
+        row = next((r for r in rows if r["label"] == label(settings) and r["seeds"] == largest
+                    and "error" not in r), None)  # fmt: skip
+        if row is not None:
+            hours = row["ms_per_seed_iteration"] * 50 * 1_000_000 / 3.6e6
+            print(
+                f"- {row['label']}, K = {largest}: {row['ms_per_seed_iteration']:.3f} ms per "
+                f"seed-iteration (target <= {target}); one table row (50 seeds x 1,000,000 "
+                f"iterations) {hours:.1f} h on one core; peak {row['peak_rss_mb'] / 1024:.2f} GB "
+                "(target <= 8)"
+            )
+    for row in rows:
+        if row.get("horizon") == 4 and "error" not in row:
+            print(f"- {row['label']}, K = {row['seeds']}: peak {row['peak_rss_mb'] / 1024:.2f} GB "
+                  "(target <= 8)")  # fmt: skip
+
+
+def run_seeded(args: argparse.Namespace) -> list[dict]:
+    jobs = [(settings, k) for settings, _ in SEEDED for k in args.seeds]
+    jobs += [(settings, 10) for settings in SEEDED_MEMORY]
+    rows = []
+    for settings, k in jobs:
+        if args.only and args.only not in label(settings):
+            continue
+        start = time.time()
+        command = [sys.executable, __file__, "--child", json.dumps(settings), "--child-seeds",
+                   str(k), "--learning-starts", str(args.learning_starts), "--measure",
+                   str(args.measure)]  # fmt: skip
+        result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+        if result.returncode != 0:
+            rows.append({"label": label(settings), **settings, "seeds": k,
+                         "error": result.stderr.strip()[-500:]})  # fmt: skip
+        else:
+            rows.append(json.loads(result.stdout.strip().splitlines()[-1]))
+        print(f"{label(settings)}, K = {k}: done in {time.time() - start:.0f} s", file=sys.stderr,
+              flush=True)  # fmt: skip
+    return rows
+
+
 def run_child(settings: dict, args: argparse.Namespace) -> dict:
     command = [sys.executable, __file__, "--child", json.dumps(settings)]
     command += [
@@ -188,11 +336,27 @@ def main() -> int:
     parser.add_argument("--measure", type=int, default=None, help="timed iterations")
     parser.add_argument("--only", default=None, help="run configurations whose label has this")
     parser.add_argument("--json", dest="json_out", default=None, help="also write rows here")
+    parser.add_argument(
+        "--seeds", default=None, help="K seeds per process to time, e.g. 1,10,50 (issue 9)"
+    )
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--child-seeds", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     args.buffer_size = args.buffer_size or (500 if args.quick else 20_000)
     args.learning_starts = args.learning_starts or (100 if args.quick else 5_000)
     args.measure = args.measure or (100 if args.quick else 1_000)
+    if args.child is not None and args.child_seeds is not None:
+        settings = json.loads(args.child)
+        row = measure_seeds(settings, args.child_seeds, args.learning_starts, args.measure)
+        print(json.dumps(row))
+        return 0
+    if args.seeds is not None:
+        args.seeds = [int(k) for k in args.seeds.split(",")]
+        rows = run_seeded(args)
+        print_seed_report(rows, args)
+        if args.json_out:
+            Path(args.json_out).write_text(json.dumps(rows, indent=2) + "\n")
+        return 0
     if args.child is not None:
         settings = json.loads(args.child)
         print(json.dumps(measure(settings, args.buffer_size, args.learning_starts, args.measure)))

@@ -44,17 +44,19 @@ def trajectory(trainer: Trainer, k: int, iterations: int) -> tuple[list, list, l
 
 
 @pytest.mark.parametrize(
-    "learner, exploration, horizon",
+    "learner, exploration, horizon, net",
     [
-        ("sigma-delta", "sequenced", 3),
-        ("sigma", "individual-actions", 2),  # dense sigma (stochastic rules)
-        ("idqn", "individual-rules", 3),
+        ("sigma-delta", "sequenced", 3, "large"),  # the t=2 learners on the sparse path
+        ("sigma", "individual-actions", 2, "small"),  # dense sigma (stochastic rules)
+        ("idqn", "individual-rules", 3, "small"),
     ],
 )
-def test_a_seed_trains_alike_alone_and_inside_a_batch(tmp_path, learner, exploration, horizon):
+def test_a_seed_trains_alike_alone_and_inside_a_batch(tmp_path, learner, exploration, horizon, net):
     """Issue 9's independence test: seed 3 alone and seed 3 inside seeds 0-7 take the same
-    actions and greedy rules for 500 iterations after learning starts; their losses agree."""
-    config = small(learner=learner, exploration=exploration, seed=3, horizon=horizon)
+    actions and greedy rules for 500 iterations after learning starts; their losses agree to
+    1e-5 relative (bitwise on the dense path; the sparse path's batch-wide choice of a dense
+    minibatch, when a seed touches most columns, changes the rounding)."""
+    config = small(learner=learner, exploration=exploration, seed=3, horizon=horizon, net=net)
     steps = config.learning_starts + 500
     alone = trajectory(Trainer(config, tmp_path / "alone"), 0, steps)
     batch = Trainer(config, tmp_path / "batch" / "b", seeds=range(8))
@@ -65,6 +67,8 @@ def test_a_seed_trains_alike_alone_and_inside_a_batch(tmp_path, learner, explora
     trained = alone[1][config.learning_starts :]
     assert np.isfinite(trained).all() and (trained > 0).all()
     np.testing.assert_allclose(together[1], alone[1], rtol=1e-5)
+    if net == "small":
+        np.testing.assert_array_equal(together[1], alone[1])
     for rules_alone, rules_together in zip(alone[2], together[2], strict=True):
         for joint_alone, joint_together in zip(rules_alone, rules_together, strict=True):
             for rule_alone, rule_together in zip(joint_alone, joint_together, strict=True):
@@ -198,3 +202,9 @@ def test_evaluate_points_from_a_batch_folder_to_its_seeds(tmp_path):
     Trainer.create(small(iterations=60, log_dir=str(tmp_path), name="b"), ["t"], seeds=[0, 1])
     result = run("evaluate.py", tmp_path / "b-seeds0-1", cwd=tmp_path, check=False)
     assert_one_line_error(result, "is the batch folder of seeds [0, 1]", "b-s0")
+
+
+def test_one_seed_of_seeds_is_a_lone_run_named_like_a_batch_seed(tmp_path):
+    trainer = Trainer.create(small(log_dir=str(tmp_path), name="g"), ["t"], seeds=[5])
+    assert trainer.n_seeds == 1 and trainer.folder.name == "g-s5" and trainer.seeds == [5]
+    assert trainer.folder.read_config().seed == 5

@@ -13,8 +13,15 @@ from pathlib import Path
 import pytest
 
 from sb3_sigma.cli import main as cli_main
+from sb3_sigma.errors import ConfigError
 from sb3_sigma.experiments.experiment import load_experiment, parse_assignments
-from sb3_sigma.experiments.sweep import Progress, plan_sweep
+from sb3_sigma.experiments.sweep import (
+    Progress,
+    execute_batch,
+    lock_path,
+    plan_batches,
+    plan_sweep,
+)
 from sb3_sigma.learning.config import to_arguments
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -171,6 +178,7 @@ def test_bad_experiment_files_give_one_line(tmp_path, capsys, text, fragment):
         (["EXP", "--set", "iterations"], "KEY=VALUE"),
         (["EXP", "--scheduler", "tcp://127.0.0.1:1"], "--scheduler needs --engine dask"),
         (["EXP", "--seeds", "0"], "must be at least 1"),
+        (["EXP", "--seeds-per-process", "0"], "must be at least 1"),
         (["EXP", "--set", "learning-rate=nan"], "--learning-rate must be a finite number"),
         (
             ["EXP", "--set", "max-memory=0.001", "--jobs", "2"],
@@ -207,7 +215,8 @@ def test_interrupted_sweep_resumes_without_repeating_work(tmp_path):
     deadline = time.time() + 150
     try:
         while time.time() < deadline and process.poll() is None:
-            finished = results_mtimes(out)
+            # both seeds of the batch "short" have their results (train.py writes them one by one)
+            finished = {"short-s0", "short-s1"} <= set(results_mtimes(out))
             resumable = [
                 p.parent for p in out.glob("long-*/checkpoint.pt")
                 if not (p.parent / "results.json").exists()
@@ -381,3 +390,160 @@ def test_dask_sweep_reports_an_unreachable_scheduler(tmp_path, capsys, monkeypat
                   "tcp://127.0.0.1:9", "--out", str(tmp_path / "out")])  # fmt: skip
     assert exit_info.value.code == 2
     assert "cannot reach the Dask scheduler" in capsys.readouterr().err
+
+
+# --- seeds in batches (--seeds-per-process) -----------------------------------------------------
+
+
+def test_seeds_are_grouped_into_even_batches_and_forced_runs_alone(tmp_path):
+    """Planning only: a configuration's seeds in the fewest even batches of at most K, each a
+    ``train.py --seeds`` named after the configuration; forced configurations one per process."""
+    plan = plan_sweep(load_experiment(EXPERIMENTS / "table9.1.toml"), tmp_path, "quick", seeds=60)
+    batches = plan_batches(plan)
+    assert [(b.name, len(b.runs)) for b in batches] == [
+        ("small-sigma-delta-seeds0-29", 30), ("small-sigma-delta-seeds30-59", 30),
+        ("large-sigma-delta-seeds0-29", 30), ("large-sigma-delta-seeds30-59", 30),
+    ]  # fmt: skip
+    first = batches[0]
+    assert first.arguments[first.arguments.index("--name") + 1] == "small-sigma-delta"
+    assert "--seed" not in first.arguments
+    assert not first.resume and first.folder == tmp_path / first.name
+    one_each = plan_sweep(plan.experiment, tmp_path, "quick", seeds=3, seeds_per_process=1)
+    alone = plan_batches(one_each)
+    assert [b.name for b in alone][:3] == ["small-sigma-delta-s0", "small-sigma-delta-s1",
+                                           "small-sigma-delta-s2"]  # fmt: skip
+    assert all(b.arguments == b.runs[0].arguments for b in alone)
+    forced = plan_sweep(load_experiment(EXPERIMENTS / "table9.3.toml"), tmp_path, "quick", seeds=3)
+    assert forced.seeds_per_process == 50
+    batches = plan_batches(forced)
+    assert len(batches) == 30 and all(len(b.runs) == 1 for b in batches)
+    assert all(b.arguments == b.runs[0].arguments and "--seed" in b.arguments for b in batches)
+    with pytest.raises(ConfigError, match="--seeds-per-process must be from 1 to 1000"):
+        plan_sweep(forced.experiment, tmp_path, seeds_per_process=0)
+
+
+@pytest.fixture(scope="module")
+def two_sweeps(tmp_path_factory):
+    """The same 2-seed sweep as one batch (the default) and one seed per process, side by side."""
+    folder = tmp_path_factory.mktemp("batches")
+    experiment = write_experiment(folder, '[[configuration]]\nname = "a"\niterations = 100\n')
+    outs = {"batched": folder / "batched", "alone": folder / "alone"}
+    flags = {"batched": ["--jobs", "1"], "alone": ["--jobs", "2", "--seeds-per-process", "1"]}
+    processes = {
+        key: subprocess.Popen(
+            sweep_command(experiment, "--budget", "quick", "--out", out, *flags[key]),
+            cwd=folder,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for key, out in outs.items()
+    }
+    for process in processes.values():
+        stdout, stderr = process.communicate(timeout=240)
+        assert process.returncode == 0, stderr
+        assert "2 finished now" in stdout
+    return {**outs, "experiment": experiment}
+
+
+def test_a_batch_of_seeds_writes_each_run_as_alone(two_sweeps):
+    batched, alone = two_sweeps["batched"], two_sweeps["alone"]
+    batch = batched / "a-seeds0-1"
+    assert json.loads((batch / "batch.json").read_text()) == {
+        "seeds": [0, 1], "runs": ["a-s0", "a-s1"],
+    }  # fmt: skip
+    assert (batch / "checkpoint.pt").is_file() and not (batch / "results.json").exists()
+    assert not list(alone.glob("*-seeds*"))
+    records = {key: manifest(two_sweeps[key]) for key in ("batched", "alone")}
+    assert records["batched"]["seeds_per_process"] == 50
+    assert records["alone"]["seeds_per_process"] == 1
+    for seed in (0, 1):
+        name = f"a-s{seed}"
+        mine, lone = batched / name, alone / name
+        assert json.loads((mine / "batch.json").read_text()) == {"batch": batch.name, "seed": seed}
+        files = {p.name for p in lone.iterdir()} - {"checkpoint.pt"} | {"batch.json"}
+        assert {p.name for p in mine.iterdir()} == files  # the checkpoint is the batch's
+        assert sorted(p.name for p in (mine / "models").iterdir()) == sorted(
+            p.name for p in (lone / "models").iterdir()
+        )
+        configs = [json.loads((f / "config.json").read_text()) for f in (mine, lone)]
+        assert configs[0]["seed"] == seed and configs[0]["name"] == name
+        assert {**configs[0], "log_dir": None} == {**configs[1], "log_dir": None}
+        results = [json.loads((f / "results.json").read_text()) for f in (mine, lone)]
+        for key in ("mean_reward", "exact_value", "iterations", "optimal", "equilibrium"):
+            assert results[0][key] == results[1][key], key
+        assert results[0]["iterations"] == 100
+        assert [r["seeds_in_process"] for r in results] == [2, 1]
+        entries = [records[key]["runs"][name] for key in ("batched", "alone")]
+        assert [e["status"] for e in entries] == ["finished", "finished"]
+        assert [e["process"] for e in entries] == [batch.name, name]
+        assert entries[0]["command"][-2:] == ["--seeds", "0-1"]
+        assert json.loads((mine / "sweep_run.json").read_text())["status"] == "finished"
+    assert (batched / "logs" / f"{batch.name}.err").is_file()
+
+
+def _killed(config_flags: list[str], seeds: list[int], iterations: int) -> Path:
+    """What ``train.py FLAGS --seeds SEEDS`` (or ``FLAGS`` alone) leaves when killed after
+    ``iterations`` iterations: a checkpoint when that is a positive number, else nothing."""
+    from sb3_sigma.learning.config import from_namespace
+    from sb3_sigma.learning.trainer import Trainer
+    from sb3_sigma.train import build_parser
+
+    flags = list(config_flags)
+    if len(seeds) > 1:
+        flags += ["--seeds", ",".join(map(str, seeds))]
+    config = from_namespace(build_parser().parse_args(flags))
+    config.seed = seeds[0]
+    command = ["python", "-m", "sb3_sigma.train", *flags]
+    trainer = Trainer.create(config, command, seeds if len(seeds) > 1 else None)
+    for _ in range(iterations):
+        trainer.run_iteration()
+    if iterations:
+        trainer.folder.save_checkpoint(trainer.state_dict())
+    return trainer.folder.path
+
+
+def test_a_restart_skips_finished_seeds_and_resumes_batches_as_they_are(tmp_path, two_sweeps):
+    out = tmp_path / "out"
+    shutil.copytree(two_sweeps["batched"], out)  # seeds 0 and 1 finished, in one batch
+    before = results_mtimes(out)
+    experiment = load_experiment(two_sweeps["experiment"])
+    plan = plan_sweep(experiment, out, "quick", seeds=7, seeds_per_process=4)
+    flags = list(plan.batch_arguments["a"])
+    resumed = _killed(flags, [2, 3], 60)  # killed after its checkpoint at 60 of 100 iterations
+    lone = _killed(list(plan.runs[4].arguments), [4], 60)  # a run alone, checkpointed
+    stale = _killed(flags, [5, 6], 0)  # killed before its first checkpoint
+    (stale / "marker").write_text("left by the killed batch")
+    batches = {b.name: b for b in plan_batches(plan)}
+    assert {name: [s.seed for s in b.runs] for name, b in batches.items()} == {
+        "a-seeds2-3": [2, 3], "a-s4": [4], "a-seeds5-6": [5, 6],
+    }  # fmt: skip
+    assert batches["a-seeds2-3"].resume and batches["a-s4"].resume
+    assert not batches["a-seeds5-6"].resume
+    with open(lock_path(out, "a-s3"), "a+") as held:  # one run of a batch executes elsewhere
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        outcomes = execute_batch(batches["a-seeds2-3"])
+    assert [o.status for o in outcomes] == ["busy", "busy"] and "a-s3.lock" in outcomes[0].error
+
+    result = run_sweep(two_sweeps["experiment"], "--budget", "quick", "--out", out, "--seeds", "7",
+                       "--seeds-per-process", "4", "--jobs", "2", cwd=tmp_path)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "5 finished now, 2 already finished" in result.stdout
+    after = results_mtimes(out)
+    assert set(after) == {f"a-s{seed}" for seed in range(7)}
+    assert all(after[name] == mtime for name, mtime in before.items())
+    assert (resumed.name, lone.name, stale.name) == ("a-seeds2-3", "a-s4", "a-seeds5-6")
+    assert not (stale / "marker").exists() and (stale / "checkpoint.pt").is_file()
+    runs = manifest(out)["runs"]
+    expected = {2: ("a-seeds2-3", True), 3: ("a-seeds2-3", True), 4: ("a-s4", True),
+                5: ("a-seeds5-6", False), 6: ("a-seeds5-6", False)}  # fmt: skip
+    for seed, (process, was_resumed) in expected.items():
+        entry = runs[f"a-s{seed}"]
+        assert (entry["status"], entry["process"], entry["resumed"]) == (
+            "finished", process, was_resumed,
+        )  # fmt: skip
+        results = json.loads((out / f"a-s{seed}" / "results.json").read_text())
+        assert results["iterations"] == 100
+        assert results["seeds_in_process"] == (1 if seed == 4 else 2)
+    assert runs["a-s2"]["command"][-3:] == ["--resume", str(resumed), "--no-progress"]
+    assert runs["a-s0"]["status"] == "finished" and runs["a-s0"]["attempts"] == 1

@@ -1,24 +1,32 @@
-"""Sweeps: every (configuration x seed) of an experiment file as its own ``train.py`` run.
+"""Sweeps: every (configuration x seed) of an experiment file, in batches of seeds per process.
 
 The experiment file (``experiments/*.toml``: configurations, seeds, settings, budgets) is read
 and checked by :mod:`sb3_sigma.experiments.experiment`. This module plans a sweep
-(:func:`plan_sweep`), executes its runs (:func:`run_sweep`), records them in the manifest and
-shows the progress; it is the ``sb3-sigma sweep`` command.
+(:func:`plan_sweep`), groups its runs into processes (:func:`plan_batches`), executes them
+(:func:`run_sweep`), records every run in the manifest and shows the progress; it is the
+``sb3-sigma sweep`` command.
 
-Every run is ``python -m sb3_sigma.train ... --log-dir OUT --name <configuration>-s<seed>
---torch-threads 1 --no-progress`` in a subprocess (``python train.py`` with the same flags), so a
-run of a sweep is exactly a run a researcher could start by hand, and sweeps work from any
-install of the package. What the disk says is the truth, the manifest ``OUT/sweep.json`` is the
-record:
+Every process is ``python -m sb3_sigma.train ... --log-dir OUT --torch-threads 1
+--no-progress`` in a subprocess (``python train.py`` with the same flags): a batch of up to
+``--seeds-per-process`` seeds of one configuration (``--seeds 0-49 --name <configuration>``,
+each seed into its run folder ``<configuration>-s<seed>``, the batch's checkpoint in
+``<configuration>-seeds0-49``), or one run alone (``--seed S --name <configuration>-s<S>``;
+forced configurations always run alone). So a sweep's process is exactly one a researcher could
+start by hand, and sweeps work from any install of the package. What the disk says is the
+truth, the manifest ``OUT/sweep.json`` is the record (one entry per run):
 
 - ``results.json`` in the run folder: finished, skipped on a restart;
-- ``checkpoint.pt`` but no results: continued with ``train.py --resume``;
-- a folder with neither (killed before its first checkpoint): removed and started again.
+- a checkpoint (``checkpoint.pt`` of a lone run, or of the batch folder its ``batch.json``
+  names) but no results: continued with ``train.py --resume``, a batch as it is (whatever
+  ``--seeds-per-process`` is now);
+- a folder with neither (killed before its first checkpoint): removed, with its batch folder,
+  and started again in a new batch of the seeds not finished.
 
-Each run holds an exclusive ``flock`` on ``OUT/locks/<name>.lock`` while it executes, passed on to
-the ``train.py`` process, so a run is never executed twice at once, even by an orphaned process of
-a sweep that was killed. Runs execute on local cores (a thread per job waiting on its subprocess)
-or as tasks of a Dask distributed cluster (``--engine dask --scheduler ADDRESS``).
+Each run has an exclusive ``flock`` on ``OUT/locks/<name>.lock``; a process holds the locks of
+all its runs while it executes, and passes them on to its ``train.py``, so a run is never
+executed twice at once, even by an orphaned process of a sweep that was killed. Processes
+execute on local cores (a thread per job waiting on its subprocess) or as tasks of a Dask
+distributed cluster (``--engine dask --scheduler ADDRESS``), one task per process.
 """
 
 from __future__ import annotations
@@ -43,8 +51,15 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from ..console import positive_int
-from ..errors import ConfigError, SweepError
-from ..learning.config import RunConfig, is_thesis_budget, to_arguments, value_text
+from ..errors import ConfigError, RunError, SweepError
+from ..learning.config import (
+    MAX_SEEDS,
+    RunConfig,
+    is_thesis_budget,
+    seeds_label,
+    to_arguments,
+    value_text,
+)
 from ..learning.runs import RunFolder, atomic_write_text
 
 # load_experiment is re-exported: ``from sb3_sigma.experiments.sweep import load_experiment,
@@ -70,6 +85,9 @@ DASK_CONNECT_TIMEOUT = "20s"
 STOP_SIGNALS = (-signal.SIGINT, -signal.SIGTERM)
 #: How long a stopped run gets to end after SIGTERM before it is killed.
 STOP_GRACE_SECONDS = 10.0
+#: Seeds of a configuration trained in one process by default: a thesis table row (50 seeds)
+#: in one process, where training costs about as much per iteration as one seed alone.
+DEFAULT_SEEDS_PER_PROCESS = 50
 
 
 # --- the plan ---------------------------------------------------------------------------------
@@ -84,7 +102,8 @@ def default_checkpoint_interval(config: RunConfig) -> int:
 class RunSpec:
     """Everything one run of a sweep needs, picklable for a Dask worker.
 
-    :param arguments: the ``train.py`` flags of a fresh start (``--resume`` replaces them).
+    :param arguments: the ``train.py`` flags of a fresh start of the run alone (a batch starts
+        with :attr:`SweepPlan.batch_arguments` and ``--resume`` replaces both).
     :param run_dir: absolute run folder ``OUT/<name>``.
     :param out_dir: absolute sweep folder (holds ``locks/`` and ``logs/``).
     :param record: written to ``<run_dir>/sweep_run.json`` when the run ends.
@@ -100,16 +119,24 @@ class RunSpec:
 
     @property
     def lock_path(self) -> Path:
-        return Path(self.out_dir) / "locks" / f"{self.name}.lock"
+        return lock_path(self.out_dir, self.name)
 
-    @property
-    def log_stem(self) -> Path:
-        return Path(self.out_dir) / "logs" / self.name
+
+def lock_path(out_dir: str | Path, name: str) -> Path:
+    """The lock of run ``name`` of the sweep in ``out_dir``."""
+    return Path(out_dir) / "locks" / f"{name}.lock"
 
 
 @dataclass(frozen=True)
 class SweepPlan:
-    """The runs of one sweep and what the manifest says about them."""
+    """The runs of one sweep and what the manifest says about them.
+
+    :param seeds_per_process: the most seeds of a configuration one ``train.py`` trains
+        (forced configurations: always one).
+    :param batch_arguments: per configuration, the ``train.py`` flags of a batch of its seeds
+        but ``--seeds`` (``--name <configuration>``, so that the seeds' run folders are the
+        runs' ``<configuration>-s<seed>``).
+    """
 
     experiment: Experiment
     budget: str
@@ -118,6 +145,13 @@ class SweepPlan:
     runs: tuple[RunSpec, ...]
     configs: dict[str, RunConfig]
     overrides: dict[str, Any] = field(default_factory=dict)
+    seeds_per_process: int = DEFAULT_SEEDS_PER_PROCESS
+    batch_arguments: dict[str, tuple[str, ...]] = field(default_factory=dict)
+
+    def process_size(self, configuration: str) -> int:
+        """The most seeds of ``configuration`` one process trains: one for a forced start."""
+        spec = next(s for s in self.runs if s.configuration == configuration)
+        return 1 if self.configs[spec.name].force_policy else self.seeds_per_process
 
 
 def plan_sweep(
@@ -127,13 +161,22 @@ def plan_sweep(
     seeds: int | None = None,
     overrides: dict[str, Any] | None = None,
     only: Sequence[str] | None = None,
+    seeds_per_process: int | None = None,
 ) -> SweepPlan:
     """Expand (configuration x seed) into run specs, every one checked as ``train.py`` would.
 
     :param seeds: run this many seeds (from the file's first seed) instead of the file's.
     :param only: configuration names to keep (default: all).
+    :param seeds_per_process: the most seeds of a configuration trained in one process
+        (default :data:`DEFAULT_SEEDS_PER_PROCESS`; forced configurations always one).
     :raises ConfigError: a bad budget, configuration name or setting.
     """
+    if seeds_per_process is None:
+        seeds_per_process = DEFAULT_SEEDS_PER_PROCESS
+    if not 1 <= seeds_per_process <= MAX_SEEDS:
+        raise ConfigError(
+            f"--seeds-per-process must be from 1 to {MAX_SEEDS}, got {seeds_per_process}"
+        )
     out_dir = Path(out_dir).expanduser().resolve()
     if seeds is not None:
         start = experiment.seeds[0]
@@ -150,7 +193,7 @@ def plan_sweep(
                 f"{', '.join(sorted(known))}"
             )
         configurations = tuple(c for c in configurations if c.name in only)
-    runs, configs, thesis_flags = [], {}, []
+    runs, configs, thesis_flags, batch_arguments = [], {}, [], {}
     for configuration in configurations:
         settings = resolve_settings(experiment, configuration, budget, overrides)
         where = f"{experiment.path} configuration {configuration.name} (budget {budget})"
@@ -159,12 +202,13 @@ def plan_sweep(
             settings["checkpoint_interval"] = default_checkpoint_interval(config)
         thesis = budget == "thesis" and is_thesis_budget(config)
         thesis_flags.append(thesis)
+        shared = {"log_dir": str(out_dir), "torch_threads": 1, "progress": False}
+        batch_arguments[configuration.name] = tuple(
+            to_arguments({**settings, **shared, "name": configuration.name})
+        )
         for seed in seed_list:
             name = f"{configuration.name}-s{seed}"
-            managed = {
-                "seed": seed, "log_dir": str(out_dir), "name": name, "torch_threads": 1,
-                "progress": False,
-            }  # fmt: skip
+            managed = {**shared, "seed": seed, "name": name}
             arguments = to_arguments({**settings, **managed})
             configs[name] = run_config({**settings, **managed}, where)
             record = {
@@ -181,11 +225,49 @@ def plan_sweep(
                         str(out_dir), record)
             )  # fmt: skip
     return SweepPlan(
-        experiment, budget, all(thesis_flags), out_dir, tuple(runs), configs, dict(overrides or {})
-    )
+        experiment, budget, all(thesis_flags), out_dir, tuple(runs), configs,
+        dict(overrides or {}), seeds_per_process, batch_arguments,
+    )  # fmt: skip
 
 
-# --- one run ------------------------------------------------------------------------------------
+# --- the processes -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BatchSpec:
+    """One ``train.py`` process of a sweep: one run alone, or a batch of seeds of a
+    configuration; picklable for a Dask worker.
+
+    :param name: the folder it trains in (``OUT/<name>``): the run folder of a run alone, the
+        batch folder ``<configuration>-seeds<label>`` of a batch; its logs are
+        ``OUT/logs/<name>.out`` and ``.err``.
+    :param runs: the runs of the plan it executes, by seed.
+    :param arguments: the flags of a fresh batch but ``--seeds`` (a run alone starts with its own
+        :attr:`RunSpec.arguments`).
+    :param resume: continue ``OUT/<name>`` from its checkpoint instead of starting afresh.
+    :param locks: the runs whose locks it holds besides its own (every run of a resumed batch
+        folder, also those the plan no longer has).
+    """
+
+    name: str
+    configuration: str
+    runs: tuple[RunSpec, ...]
+    arguments: tuple[str, ...]
+    out_dir: str
+    resume: bool = False
+    locks: tuple[str, ...] = ()
+
+    @property
+    def folder(self) -> Path:
+        return Path(self.out_dir) / self.name
+
+    @property
+    def log_stem(self) -> Path:
+        return Path(self.out_dir) / "logs" / self.name
+
+    @property
+    def lock_names(self) -> list[str]:
+        return sorted({*self.locks, *(spec.name for spec in self.runs)})
 
 
 @dataclass
@@ -193,12 +275,14 @@ class RunOutcome:
     """How one execution of a run ended.
 
     :param status: ``finished``, ``failed``, ``interrupted`` or ``busy`` (another process holds
-        the run's lock).
+        the lock of the run, or of a run of its batch).
     :param skipped: it had finished before; nothing ran.
     :param resumed: it continued from a checkpoint.
     :param error: the tail of ``train.py``'s stderr (or why it could not start).
     :param executor: ``host:pid`` of the process that supervised it (a Dask worker's, or the
         sweep's own).
+    :param process: the :attr:`BatchSpec.name` of the process that ran it (its logs).
+    :param seeds_in_process: how many runs that process trained together.
     """
 
     name: str
@@ -210,63 +294,187 @@ class RunOutcome:
     wall_seconds: float = 0.0
     command: list[str] | None = None
     executor: str | None = None
+    process: str | None = None
+    seeds_in_process: int = 1
+
+
+def batch_folder(run_dir: Path) -> RunFolder | None:
+    """The batch folder that trained the run in ``run_dir`` (its ``batch.json``), or ``None``
+    for a run trained alone."""
+    try:
+        record = RunFolder(run_dir).read_batch_record()
+    except (RunError, OSError):
+        return None
+    if not isinstance(record, dict) or "batch" not in record:
+        return None
+    return RunFolder(run_dir.parent / str(record["batch"]))
+
+
+def resume_folder(run_dir: Path) -> RunFolder | None:
+    """The folder whose checkpoint continues the run: the run folder of a run alone, the batch
+    folder of a run of a batch; ``None`` when there is no checkpoint to continue from."""
+    folder = RunFolder(run_dir)
+    if folder.checkpoint.is_file():
+        return folder
+    batch = batch_folder(run_dir)
+    return batch if batch is not None and batch.checkpoint.is_file() else None
 
 
 def run_state(run_dir: Path) -> str:
-    """``finished``, ``resumable`` (a checkpoint, no results), ``partial`` or ``absent``.
+    """``finished``, ``resumable`` (a checkpoint of the run or its batch, no results),
+    ``partial`` or ``absent``.
 
     A run that diverged has ended too: its ``results.json`` says so.
     """
-    folder = RunFolder(run_dir)
-    if folder.results.is_file():
+    if RunFolder(run_dir).results.is_file():
         return "finished"
-    if folder.checkpoint.is_file():
+    if resume_folder(run_dir) is not None:
         return "resumable"
     return "partial" if run_dir.exists() else "absent"
+
+
+def _batch_name(configuration: str, seeds: Sequence[int]) -> str:
+    """The batch folder ``train.py --seeds SEEDS --name CONFIGURATION`` writes."""
+    return RunConfig(name=configuration).batch_name(seeds)
+
+
+def _split(specs: Sequence[RunSpec], size: int) -> list[tuple[RunSpec, ...]]:
+    """``specs`` in the fewest consecutive groups of at most ``size``, as even as can be (60
+    seeds by 50: two of 30, which end together)."""
+    count = -(-len(specs) // size)
+    base, extra = divmod(len(specs), count) if count else (0, 0)
+    groups, start = [], 0
+    for index in range(count):
+        end = start + base + (index < extra)
+        groups.append(tuple(specs[start:end]))
+        start = end
+    return groups
+
+
+def plan_batches(plan: SweepPlan, runs: Sequence[RunSpec] | None = None) -> list[BatchSpec]:
+    """Group the runs not finished yet into ``train.py`` processes, from what is on disk.
+
+    Per configuration: a batch folder with a checkpoint is resumed as it is, with its runs
+    (whatever :attr:`SweepPlan.seeds_per_process` is now), a run alone with a checkpoint is
+    resumed alone, and the other seeds are split into batches of at most
+    :meth:`SweepPlan.process_size`. Nothing is written.
+
+    :param runs: the runs to group (default: all the plan's); finished ones are left out.
+    """
+    by_configuration: dict[str, list[RunSpec]] = {}
+    for spec in plan.runs if runs is None else runs:
+        by_configuration.setdefault(spec.configuration, []).append(spec)
+    out = str(plan.out_dir)
+    batches = []
+    for configuration, specs in by_configuration.items():
+        fresh: list[RunSpec] = []
+        resumed: dict[Path, list[RunSpec]] = {}
+        for spec in specs:
+            run_dir = Path(spec.run_dir)
+            if RunFolder(run_dir).results.is_file():
+                continue
+            home = resume_folder(run_dir)
+            if home is None:
+                fresh.append(spec)
+            else:
+                resumed.setdefault(home.path, []).append(spec)
+        for home, members in resumed.items():
+            try:
+                record = RunFolder(home).read_batch_record() or {}
+            except RunError:
+                record = {}
+            locks = tuple(str(name) for name in record.get("runs", ()))
+            batches.append(
+                BatchSpec(home.name, configuration, tuple(members), (), out, True, locks)
+            )
+        for group in _split(sorted(fresh, key=lambda s: s.seed), plan.process_size(configuration)):
+            if len(group) == 1:
+                batches.append(BatchSpec(group[0].name, configuration, group, group[0].arguments,
+                                         out))  # fmt: skip
+            else:
+                name = _batch_name(configuration, [spec.seed for spec in group])
+                arguments = plan.batch_arguments[configuration]
+                batches.append(BatchSpec(name, configuration, group, arguments, out))
+    return batches
 
 
 def _never() -> bool:
     return False
 
 
-def execute_run(spec: RunSpec, should_stop: Callable[[], bool] = _never) -> RunOutcome:
-    """Run (or resume, or skip) one run, holding its lock; ``train.py`` in a subprocess.
+def execute_batch(batch: BatchSpec, should_stop: Callable[[], bool] = _never) -> list[RunOutcome]:
+    """Run (or resume, or skip) the runs of one process, holding all their locks; ``train.py``
+    in a subprocess. Runs finished in the meantime are skipped, the others trained together.
 
     :param should_stop: polled about twice a second; when it turns true the subprocess gets
-        SIGTERM (then SIGKILL) and the outcome is ``interrupted``.
+        SIGTERM (then SIGKILL) and the outcomes are ``interrupted``.
+    :return: one outcome per run of ``batch.runs``, in their order.
     """
-    run_dir = Path(spec.run_dir)
-    spec.lock_path.parent.mkdir(parents=True, exist_ok=True)
-    spec.log_stem.parent.mkdir(parents=True, exist_ok=True)
-    lock = os.open(spec.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            return RunOutcome(
-                spec.name, "busy", error=f"{spec.lock_path} is held: the run executes elsewhere"
-            )
-        state = run_state(run_dir)
-        if state == "finished":
-            return RunOutcome(spec.name, "finished", skipped=True)
-        if should_stop():
-            return RunOutcome(spec.name, "interrupted")
-        if state == "resumable":
-            command = [*TRAIN_COMMAND, "--resume", str(run_dir), "--no-progress"]
-        else:
-            if state == "partial":  # died before its first checkpoint: nothing to keep
-                shutil.rmtree(run_dir)
-            command = [*TRAIN_COMMAND, *spec.arguments]
-        return _supervise(spec, command, lock, should_stop, resumed=state == "resumable")
-    finally:
-        os.close(lock)
+    out = Path(batch.out_dir)
+    (out / "locks").mkdir(parents=True, exist_ok=True)
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    with contextlib.ExitStack() as stack:
+        locks = []
+        for name in batch.lock_names:
+            path = lock_path(out, name)
+            lock = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            stack.callback(os.close, lock)
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                error = f"{path} is held: the run executes elsewhere"
+                return [RunOutcome(spec.name, "busy", error=error) for spec in batch.runs]
+            locks.append(lock)
+        outcomes = {
+            spec.name: RunOutcome(spec.name, "finished", skipped=True)
+            for spec in batch.runs
+            if run_state(Path(spec.run_dir)) == "finished"
+        }
+        todo = [spec for spec in batch.runs if spec.name not in outcomes]
+        if todo and should_stop():
+            outcomes.update((spec.name, RunOutcome(spec.name, "interrupted")) for spec in todo)
+        elif todo:
+            if batch.resume:
+                command = [*TRAIN_COMMAND, "--resume", str(batch.folder), "--no-progress"]
+            else:
+                command = _fresh_command(batch, todo)
+            for outcome in _supervise(batch, todo, command, locks, should_stop):
+                outcomes[outcome.name] = outcome
+        return [outcomes[spec.name] for spec in batch.runs]
+
+
+def _fresh_command(batch: BatchSpec, todo: Sequence[RunSpec]) -> list[str]:
+    """Remove what runs killed before their first checkpoint left (and their batch folders);
+    the command that trains ``todo`` afresh."""
+    seeds = [spec.seed for spec in todo]
+    stale = []  # the batch folder itself, when a process died before its first checkpoint
+    if len(todo) > 1:
+        stale.append(Path(batch.out_dir) / _batch_name(batch.configuration, seeds))
+    for spec in todo:
+        run_dir = Path(spec.run_dir)
+        if not run_dir.exists() or resume_folder(run_dir) is not None:
+            continue  # a checkpoint appeared: train.py refuses, the next start resumes it
+        old = batch_folder(run_dir)
+        stale += [run_dir] + ([] if old is None else [old.path])
+    for path in stale:
+        if path.is_dir() and not RunFolder(path).checkpoint.is_file():
+            shutil.rmtree(path, ignore_errors=True)  # another batch may remove it at once
+    if len(todo) == 1:
+        return [*TRAIN_COMMAND, *todo[0].arguments]
+    label = seeds_label(seeds)  # 0-49 for a range, which --seeds reads too
+    text = label if "-" in label else ",".join(map(str, seeds))
+    return [*TRAIN_COMMAND, *batch.arguments, "--seeds", text]
 
 
 def _supervise(
-    spec: RunSpec, command: list[str], lock: int, should_stop: Callable[[], bool], resumed: bool
-) -> RunOutcome:
+    batch: BatchSpec,
+    todo: Sequence[RunSpec],
+    command: list[str],
+    locks: Sequence[int],
+    should_stop: Callable[[], bool],
+) -> list[RunOutcome]:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    out_path, err_path = spec.log_stem.with_suffix(".out"), spec.log_stem.with_suffix(".err")
+    out_path, err_path = batch.log_stem.with_suffix(".out"), batch.log_stem.with_suffix(".err")
     start = time.time()
     with open(out_path, "a") as out, open(err_path, "a") as err:
         banner = f"=== {_now()} {' '.join(command)}\n"
@@ -275,26 +483,35 @@ def _supervise(
         out.flush()
         err.flush()
         err_offset = err.tell()
-        # The lock travels with train.py: if this process dies, the run stays locked until
+        # The locks travel with train.py: if this process dies, the runs stay locked until
         # train.py ends too.
         process = subprocess.Popen(
-            command, stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=env, pass_fds=(lock,)
-        )
+            command, stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=env,
+            pass_fds=tuple(locks),
+        )  # fmt: skip
         stopped = _wait(process, should_stop)
     wall = time.time() - start
-    outcome = RunOutcome(
-        spec.name, "failed", resumed=resumed, returncode=process.returncode,
-        wall_seconds=round(wall, 3), command=command,
-        executor=f"{socket.gethostname()}:{os.getpid()}",
-    )  # fmt: skip
-    if run_state(Path(spec.run_dir)) == "finished":
-        outcome.status = "finished"
-    elif stopped or process.returncode in STOP_SIGNALS or _stopping(should_stop):
-        outcome.status = "interrupted"
-    else:
-        outcome.error = _tail(err_path, err_offset) or f"train.py exited with {process.returncode}"
-    _write_run_record(spec, outcome)
-    return outcome
+    interrupted = stopped or process.returncode in STOP_SIGNALS or _stopping(should_stop)
+    error = None
+    outcomes = []
+    for spec in todo:
+        outcome = RunOutcome(
+            spec.name, "failed", resumed=batch.resume, returncode=process.returncode,
+            wall_seconds=round(wall, 3), command=command,
+            executor=f"{socket.gethostname()}:{os.getpid()}", process=batch.name,
+            seeds_in_process=len(todo),
+        )  # fmt: skip
+        if run_state(Path(spec.run_dir)) == "finished":
+            outcome.status = "finished"
+        elif interrupted:
+            outcome.status = "interrupted"
+        else:
+            if error is None:
+                error = _tail(err_path, err_offset) or f"train.py exited with {process.returncode}"
+            outcome.error = error
+        _write_run_record(spec, outcome)
+        outcomes.append(outcome)
+    return outcomes
 
 
 def _stopping(should_stop: Callable[[], bool]) -> bool:
@@ -366,6 +583,7 @@ class Manifest:
             "budget_note": "thesis budget" if plan.thesis_budget else NOT_THESIS_NOTE,
             "overrides": {key: value_text(key, value) for key, value in plan.overrides.items()},
             "engine": engine,
+            "seeds_per_process": plan.seeds_per_process,
             "configurations": _merge_configurations(
                 previous.get("configurations", []), experiment, {r.configuration for r in plan.runs}
             ),
@@ -411,6 +629,7 @@ class Manifest:
             entry["attempts"] = self.runs[outcome.name].get("attempts", 0) + 1
             entry["command"] = outcome.command
             entry["executor"] = outcome.executor
+            entry["process"] = outcome.process
         self.set(outcome.name, **entry)
 
     def counts(self, names: Sequence[str]) -> dict[str, int]:
@@ -582,6 +801,8 @@ class SweepSummary:
     busy: int = 0
     wall_seconds: float = 0.0
     failures: dict[str, str] = field(default_factory=dict)
+    #: per failed run, the process whose logs (``OUT/logs/<process>.err``) say why
+    logs: dict[str, str] = field(default_factory=dict)
 
 
 def run_sweep(
@@ -592,10 +813,11 @@ def run_sweep(
     client: Any = None,
     stream: TextIO | None = None,
 ) -> SweepSummary:
-    """Execute every run of the plan not finished yet; record outcomes in the manifest.
+    """Execute every run of the plan not finished yet, in processes of up to
+    ``plan.seeds_per_process`` seeds (:func:`plan_batches`); record outcomes in the manifest.
 
-    :param engine: ``local`` (subprocesses on this machine) or ``dask``.
-    :param jobs: local runs at once (default: the usable cores); for ``dask`` without a
+    :param engine: ``local`` (subprocesses on this machine) or ``dask`` (a task per process).
+    :param jobs: local processes at once (default: the usable cores); for ``dask`` without a
         scheduler, the workers of the local cluster started for the sweep.
     :param scheduler: address of a running Dask scheduler (``tcp://host:8786``).
     :param client: an existing ``distributed.Client`` (e.g. on a dask-jobqueue cluster).
@@ -604,7 +826,7 @@ def run_sweep(
     if engine not in ENGINES:
         raise ConfigError(f"unknown engine {engine!r}; choose {' or '.join(ENGINES)}")
     jobs = jobs or usable_cores()
-    check_sweep_size(plan, min(jobs, len(plan.runs)) if engine == "local" else 1)
+    check_sweep_size(plan, jobs if engine == "local" else 1)
     plan.out_dir.mkdir(parents=True, exist_ok=True)
     with _sweep_lock(plan.out_dir):
         check_consistent(plan)
@@ -616,45 +838,53 @@ def run_sweep(
         for spec in plan.runs:
             if spec not in todo and not RunFolder(Path(spec.run_dir)).sweep_record.is_file():
                 _write_run_record(spec, RunOutcome(spec.name, "finished"))
+        batches = plan_batches(plan, todo)
         label = f"{plan.experiment.name} [{budget_text(plan.budget, plan.thesis_budget)}]"
         start = time.time()
-        if todo:
+        if batches:
             if engine == "local":
-                _run_local(todo, jobs, manifest, summary, Progress(label, len(todo), jobs, stream))
+                progress = Progress(label, len(todo), min(jobs, len(batches)), stream)
+                _run_local(batches, jobs, manifest, summary, progress)
             else:
-                _run_dask(todo, jobs, scheduler, client, manifest, summary, label, stream)
+                _run_dask(batches, jobs, scheduler, client, manifest, summary, label, stream)
         summary.wall_seconds = time.time() - start
         manifest.save()
         return summary
 
 
-def check_sweep_size(plan: SweepPlan, at_once: int) -> None:
-    """Refuse, before any run starts, a sweep whose runs would not fit in memory side by side.
+def check_sweep_size(plan: SweepPlan, jobs: int) -> None:
+    """Refuse, before any run starts, a sweep whose processes would not fit in memory side by
+    side.
 
-    :param at_once: runs that execute at the same time on this machine.
+    :param jobs: processes that execute at the same time on this machine, each training up to
+        :meth:`SweepPlan.process_size` seeds of its configuration.
     :raises TooLargeError: one line naming the configuration, the estimate and the ways out.
     """
     from ..core.problems import load_problem
     from ..errors import UserError
     from ..learning.footprint import Footprint, check_memory, run_footprint
 
-    checked = set()
+    first: dict[str, RunSpec] = {}
+    counts: dict[str, int] = {}
     for spec in plan.runs:
-        if spec.configuration in checked:
-            continue
-        checked.add(spec.configuration)
+        first.setdefault(spec.configuration, spec)
+        counts[spec.configuration] = counts.get(spec.configuration, 0) + 1
+    sizes = {c: min(plan.process_size(c), n) for c, n in counts.items()}
+    at_once = min(jobs, sum(-(-counts[c] // sizes[c]) for c in counts))
+    for configuration, spec in first.items():
         config = plan.configs[spec.name]
         try:
             problem = load_problem(config.problem, config.discount)
         except UserError:
             continue  # the run fails with this error, recorded in the manifest
-        one = run_footprint(problem, config)
+        one = run_footprint(problem, config, n_seeds=sizes[configuration])
         together = Footprint({part: size * at_once for part, size in one.parts.items()})
         limit = None if config.max_memory is None else int(config.max_memory * 1e9 * at_once)
         check_memory(
-            together, limit, f"{at_once} run(s) at once of configuration {spec.configuration}",
-            "use fewer --jobs, --set statistic=oh, a smaller horizon or buffer-size, or raise "
-            "max-memory",
+            together, limit,
+            f"{at_once * sizes[configuration]} run(s) at once of configuration {configuration}",
+            "use fewer --jobs or --seeds-per-process, --set statistic=oh, a smaller horizon or "
+            "buffer-size, or raise max-memory",
         )  # fmt: skip
 
 
@@ -687,55 +917,84 @@ def _account(outcome: RunOutcome, manifest: Manifest, summary: SweepSummary, pro
             summary.skipped += 1
         else:
             summary.finished += 1
-            progress.durations.append(outcome.wall_seconds)
+            # per run: a process of K seeds does K runs' work in its wall time
+            progress.durations.append(outcome.wall_seconds / outcome.seeds_in_process)
     elif outcome.status == "failed":
         summary.failed += 1
         lines = (outcome.error or "").splitlines()
         summary.failures[outcome.name] = lines[-1] if lines else "no error output"
+        summary.logs[outcome.name] = outcome.process or outcome.name
     elif outcome.status == "busy":
         summary.busy += 1
     manifest.save()
 
 
-def _progress_counts(manifest: Manifest, names: Sequence[str], starts: dict[str, float]):
+def _stopped(outcome: RunOutcome, spec: RunSpec, manifest: Manifest) -> None:
+    """Record the outcome of a run whose sweep was stopped."""
+    if outcome.status == "interrupted":
+        manifest.set(spec.name, status=_disk_status(Path(spec.run_dir), None))
+    else:
+        manifest.record(outcome)
+
+
+def _progress_counts(
+    manifest: Manifest, names: Sequence[str], starts: dict[str, tuple[float, int]]
+):
+    """Runs done, the ages of the running ones and runs failed, for :meth:`Progress.show`.
+
+    :param starts: per running run, when its process started and how many runs it trains; its
+        age counts as a share of that process (a run's part of the process's wall time).
+    """
     counts = manifest.counts(names)
     done = counts.get("finished", 0)
     failed = counts.get("failed", 0) + counts.get("busy", 0)
     now = time.time()
-    ages = [now - started for name, started in list(starts.items()) if name in names]
+    ages = [(now - started) / size for started, size in list(starts.values())]
     return done, ages, failed
 
 
+def _mark_running(batch: BatchSpec, starts: dict[str, tuple[float, int]], manifest) -> None:
+    started = time.time()
+    for spec in batch.runs:
+        starts[spec.name] = (started, len(batch.runs))
+        manifest.set(spec.name, status="running")
+
+
 def _run_local(
-    todo: list[RunSpec], jobs: int, manifest: Manifest, summary: SweepSummary, progress: Progress
+    batches: list[BatchSpec],
+    jobs: int,
+    manifest: Manifest,
+    summary: SweepSummary,
+    progress: Progress,
 ) -> None:
     stop = threading.Event()
-    starts: dict[str, float] = {}
-    names = [s.name for s in todo]
+    starts: dict[str, tuple[float, int]] = {}
+    names = [spec.name for batch in batches for spec in batch.runs]
     for name in names:
         manifest.set(name, status="pending")
 
-    def job(spec: RunSpec) -> RunOutcome:
+    def job(batch: BatchSpec) -> list[RunOutcome]:
         if stop.is_set():
-            return RunOutcome(spec.name, "interrupted")
-        starts[spec.name] = time.time()
-        manifest.set(spec.name, status="running")
+            return [RunOutcome(spec.name, "interrupted") for spec in batch.runs]
+        _mark_running(batch, starts, manifest)
         try:
-            return execute_run(spec, stop.is_set)
+            return execute_batch(batch, stop.is_set)
         finally:
-            starts.pop(spec.name, None)
+            for spec in batch.runs:
+                starts.pop(spec.name, None)
 
     pool = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="sweep-run")
-    futures: dict[Future, RunSpec] = {}
+    futures: dict[Future, BatchSpec] = {}
     waiting: set[Future] = set()
     try:
         with _interruptible():
-            futures = {pool.submit(job, spec): spec for spec in todo}
+            futures = {pool.submit(job, batch): batch for batch in batches}
             waiting = set(futures)
             while waiting:
                 for future in [f for f in waiting if f.done()]:
                     waiting.discard(future)
-                    _account(future.result(), manifest, summary, progress)
+                    for outcome in future.result():
+                        _account(outcome, manifest, summary, progress)
                 progress.show(*_progress_counts(manifest, names, starts))
                 time.sleep(0.25)
             progress.show(*_progress_counts(manifest, names, starts), force=True)
@@ -745,26 +1004,24 @@ def _run_local(
         progress.stream.write("\nstopping: ending the running runs (rerun to continue)\n")
         with _uninterruptible():
             for future in waiting:  # the ones not accounted for yet
-                spec, outcome = futures[future], future.result()
-                if outcome.status == "interrupted":
-                    manifest.set(spec.name, status=_disk_status(Path(spec.run_dir), None))
-                else:
-                    manifest.record(outcome)
+                batch = futures[future]
+                for spec, outcome in zip(batch.runs, future.result(), strict=True):
+                    _stopped(outcome, spec, manifest)
             manifest.save()
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _dask_task(spec: RunSpec, stop_event: str) -> RunOutcome:
-    """What a Dask worker runs: :func:`execute_run` with a cluster-wide stop flag."""
+def _dask_task(batch: BatchSpec, stop_event: str) -> list[RunOutcome]:
+    """What a Dask worker runs: :func:`execute_batch` with a cluster-wide stop flag."""
     import distributed
 
     event = distributed.Event(stop_event)
-    return execute_run(spec, event.is_set)
+    return execute_batch(batch, event.is_set)
 
 
 def _run_dask(
-    todo: list[RunSpec],
+    batches: list[BatchSpec],
     jobs: int,
     scheduler: str | None,
     client: Any,
@@ -798,27 +1055,27 @@ def _run_dask(
                     raise SweepError(
                         f"cannot reach the Dask scheduler at {scheduler} ({error})"
                     ) from None
-        parallel = sum(client.nthreads().values()) or 1
-        progress = Progress(label, len(todo), parallel, stream)
+        names = [spec.name for batch in batches for spec in batch.runs]
+        parallel = min(sum(client.nthreads().values()) or 1, len(batches))
+        progress = Progress(label, len(names), parallel, stream)
         token = f"sb3-sigma-stop-{os.getpid()}-{time.time_ns()}"
         stop = distributed.Event(token, client=client)
         futures = {
-            client.submit(_dask_task, spec, token, key=f"{spec.name}-{token}", pure=False,
-                          retries=0): spec
-            for spec in todo
+            client.submit(_dask_task, batch, token, key=f"{batch.name}-{token}", pure=False,
+                          retries=0): batch
+            for batch in batches
         }  # fmt: skip
-        keys = {future.key: spec.name for future, spec in futures.items()}
-        names = [s.name for s in todo]
-        starts: dict[str, float] = {}
+        keys = {future.key: batch for future, batch in futures.items()}
+        starts: dict[str, tuple[float, int]] = {}
         waiting = set(futures)
         try:
             with _interruptible():
                 while waiting:
                     for future in [f for f in waiting if f.done()]:
                         waiting.discard(future)
-                        starts.pop(futures[future].name, None)
-                        _account(_dask_outcome(future, futures[future]), manifest, summary,
-                                 progress)  # fmt: skip
+                        for outcome in _dask_outcomes(future, futures[future]):
+                            starts.pop(outcome.name, None)
+                            _account(outcome, manifest, summary, progress)
                     _dask_running(client, keys, starts, manifest)
                     progress.show(*_progress_counts(manifest, names, starts))
                     time.sleep(0.5)
@@ -832,35 +1089,42 @@ def _run_dask(
             with contextlib.suppress(Exception):
                 distributed.wait(pending, timeout=STOP_GRACE_SECONDS + 5)
             for future in waiting:  # the ones not accounted for yet
-                spec = futures[future]
+                batch = futures[future]
                 if future.done():
-                    outcome = _dask_outcome(future, spec)
-                    if outcome.status != "interrupted":
-                        manifest.record(outcome)
-                        continue
-                manifest.set(spec.name, status=_disk_status(Path(spec.run_dir), None))
+                    for spec, outcome in zip(batch.runs, _dask_outcomes(future, batch),
+                                             strict=True):  # fmt: skip
+                        _stopped(outcome, spec, manifest)
+                    continue
+                for spec in batch.runs:
+                    manifest.set(spec.name, status=_disk_status(Path(spec.run_dir), None))
             client.cancel(pending)
             manifest.save()
 
 
-def _dask_outcome(future: Any, spec: RunSpec) -> RunOutcome:
+def _dask_outcomes(future: Any, batch: BatchSpec) -> list[RunOutcome]:
     try:
         return future.result()
     except Exception as error:  # the task itself broke (a worker lost, a pickling error)
-        return RunOutcome(spec.name, "failed", error=f"dask task failed: {error!r}")
+        message = f"dask task {batch.name} failed: {error!r}"
+        return [
+            RunOutcome(spec.name, "failed", error=message, process=batch.name)
+            for spec in batch.runs
+        ]
 
 
-def _dask_running(client: Any, keys: dict, starts: dict[str, float], manifest: Manifest) -> None:
-    """Mark the runs the scheduler has handed to a worker as running."""
+def _dask_running(
+    client: Any, keys: dict, starts: dict[str, tuple[float, int]], manifest: Manifest
+) -> None:
+    """Mark the runs of the processes the scheduler has handed to a worker as running."""
     try:
         processing = client.processing()
     except Exception:
         return
-    busy = {keys[key] for tasks in processing.values() for key in tasks if key in keys}
-    for name in busy:
-        if name not in starts:
-            starts[name] = time.time()
-            manifest.set(name, status="running")
+    busy = {key for tasks in processing.values() for key in tasks if key in keys}
+    for key in busy:
+        batch = keys[key]
+        if batch.runs[0].name not in starts:
+            _mark_running(batch, starts, manifest)
 
 
 # --- the command line -------------------------------------------------------------------------
@@ -873,7 +1137,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add("--seeds", type=positive_int, default=None, metavar="N",
         help="seeds per configuration (default: the file's; the thesis ran 50)")  # fmt: skip
     add("--jobs", "-j", type=positive_int, default=None, metavar="J",
-        help="runs at once (default: the usable cores)")  # fmt: skip
+        help="train.py processes at once (default: the usable cores)")  # fmt: skip
+    add("--seeds-per-process", type=positive_int, default=None, metavar="K",
+        help="train up to K seeds of a configuration in one process, in lockstep (default: "
+        f"{DEFAULT_SEEDS_PER_PROCESS}; forced configurations always 1); a restart skips "
+        "finished seeds and resumes a checkpointed batch as it is")  # fmt: skip
     add("--out", default=None, metavar="DIR",
         help="sweep folder (default: sweeps/<experiment>-<budget>)")  # fmt: skip
     add("--budget", default="thesis", metavar="NAME",
@@ -896,8 +1164,9 @@ def main(args: argparse.Namespace) -> int:
     only = [n for n in args.only.split(",") if n] if args.only else None
     out = args.out or str(Path("sweeps") / f"{experiment.name}-{args.budget}")
     plan = plan_sweep(
-        experiment, out, args.budget, args.seeds, parse_assignments(args.assignments), only
-    )
+        experiment, out, args.budget, args.seeds, parse_assignments(args.assignments), only,
+        args.seeds_per_process,
+    )  # fmt: skip
     summary = run_sweep(plan, args.engine, args.jobs, args.scheduler)
     budget = budget_text(plan.budget, plan.thesis_budget)
     print(
@@ -906,7 +1175,8 @@ def main(args: argparse.Namespace) -> int:
         f"{_duration(summary.wall_seconds)}; manifest {plan.out_dir / MANIFEST}"
     )
     for name, error in summary.failures.items():
-        print(f"  failed {name}: {error} (see {plan.out_dir / 'logs' / name}.err)")
+        log = plan.out_dir / "logs" / f"{summary.logs.get(name, name)}.err"
+        print(f"  failed {name}: {error} (see {log})")
     if summary.busy:
         print(f"  {summary.busy} run(s) are executing in another process; rerun later")
     if summary.interrupted:

@@ -132,11 +132,12 @@ class Trainer:
         :raises RunError: a folder exists already (nothing in it is touched).
         """
         config.validate()
+        if seeds is not None and len(seeds) == 1:  # --seeds 5 --name cfg: --seed 5 --name cfg-s5
+            config = config.seed_config(seeds[0])
         if Path(config.problem).is_file():
             config.problem = str(Path(config.problem).resolve())
-        seeds = [config.seed] if seeds is None or len(seeds) == 1 else list(seeds)
-        if len(seeds) == 1:
-            config.seed = seeds[0]
+        seeds = [config.seed] if seeds is None else list(seeds)
+        config.seed = seeds[0]
         log_dir = Path(config.log_dir)
         name = config.run_name() if len(seeds) == 1 else config.batch_name(seeds)
         folder = RunFolder(log_dir / name)
@@ -416,11 +417,16 @@ class Trainer:
         bar.set_postfix(progress_fields([evaluations[k] for k in self.active], self.n_seeds))
 
     def finish(self) -> list[dict]:
-        """Save every running seed's models and final evaluation as its ``results.json``."""
+        """Save every running seed's models and final evaluation as its ``results.json`` (a
+        seed whose ``results.json`` of this iteration exists already is left as it is)."""
         evaluations = self.evaluate(self.config.final_eval_episodes)
         results = []
         for k in self.active:
             run = self.runs[k]
+            written = run.read_results()  # by a batch killed while it finished, then resumed
+            if written is not None and written.get("iterations") == self.iteration:
+                results.append(written)
+                continue
             run.save_models(self.learners, k)
             result = {
                 "run": run.name,
