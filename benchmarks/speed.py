@@ -228,6 +228,12 @@ def print_seed_report(rows: list[dict], args: argparse.Namespace) -> None:
                 f"iterations) {hours:.1f} h on one core; peak {row['peak_rss_mb'] / 1024:.2f} GB "
                 "(target <= 8)"
             )
+    ones = {r["label"]: r for r in rows if r["seeds"] == 1 and "error" not in r}
+    idqn, sigma = (ones.get(label(settings)) for settings, _ in (SEEDED[0], SEEDED[4]))
+    if idqn and sigma:
+        ratio = sigma["ms_per_iteration"] / idqn["ms_per_iteration"]
+        print(f"- K = 1: sigma-DQN / i-DQN per iteration at h=3 (individual actions): {ratio:.2f} "
+              "(target <= 1.3)")  # fmt: skip
     for row in rows:
         if row.get("horizon") == 4 and "error" not in row:
             print(f"- {row['label']}, K = {row['seeds']}: peak {row['peak_rss_mb'] / 1024:.2f} GB "

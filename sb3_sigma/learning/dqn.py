@@ -208,12 +208,17 @@ class NextStepDQN(DQN):
             raise ValueError(
                 f"this learner has {n_seeds} seeds but its successor {self.successor.n_seeds}"
             )
-        sparse = self.uses_sparse_inputs and hasattr(self.replay_buffer, "sample_sparse")
+        # the successor's target pass takes sparse inputs too when its first layer is sparse
+        own = self.uses_sparse_inputs
+        following = self.successor is not None and self.successor.uses_sparse_inputs
+        sparse = (own or following) and hasattr(self.replay_buffer, "sample_sparse")
         first = self.policy.q_net.layers[0] if self.seed_batched else None
         losses = []
         for _ in range(gradient_steps):
             if sparse:
-                batch = self.replay_buffer.sample_sparse(batch_size, SPARSE_MAX_FRACTION)
+                batch = self.replay_buffer.sample_sparse(
+                    batch_size, SPARSE_MAX_FRACTION, observations=own, next_observations=following
+                )
             else:
                 batch = seed_major(self.replay_buffer.sample(batch_size))
             with th.no_grad():

@@ -144,12 +144,8 @@ class ContextColumn:
             out[dense] = self.pool[pool_rows[dense], :width]
         rows = np.flatnonzero(~dense)
         if len(rows):  # one scatter for all sparse rows of the batch
-            parts = [self.sparse[int(entry)] for entry in self.slot_entry[slots[rows]]]
-            index = np.concatenate([i for _, i in parts])
-            values = np.concatenate([v for v, _ in parts])
-            at = np.repeat(rows, [len(i) for _, i in parts])
-            keep = index < width
-            out[at[keep], index[keep]] = values[keep]
+            at, index, values = self._sparse_entries(slots, rows, width)
+            out[at, index] = values
 
     def nonzeros(self, slots: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The non-zero entries among the first ``width`` columns of the rows of ``slots``, as
@@ -159,28 +155,33 @@ class ContextColumn:
         dense = np.flatnonzero(pool_rows >= 0)
         rows = np.flatnonzero(pool_rows < 0)
         parts = [(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32))]
-        if len(rows):  # each distinct entry read once, then repeated for its rows
-            distinct, of_row = np.unique(self.slot_entry[slots[rows]], return_inverse=True)
-            entries = [self.sparse[int(entry)] for entry in distinct]
-            lengths = np.array([len(i) for _, i in entries], dtype=np.int64)
-            starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-            row_lengths = lengths[of_row]
-            ends = np.cumsum(row_lengths)
-            at = np.repeat(rows, row_lengths)
-            take = np.arange(ends[-1]) + np.repeat(
-                starts[of_row] - (ends - row_lengths), row_lengths
-            )
-            index = np.concatenate([i for _, i in entries])[take]
-            values = np.concatenate([v for v, _ in entries])[take]
-            keep = index < width
-            if not keep.all():
-                at, index, values = at[keep], index[keep], values[keep]
-            parts.append((at, index, values))
+        if len(rows):
+            parts.append(self._sparse_entries(slots, rows, width))
         if len(dense):
             block = self.pool[pool_rows[dense], :width]
             at, index = np.nonzero(block)
             parts.append((dense[at], index, block[at, index]))
         return tuple(np.concatenate(arrays) for arrays in zip(*parts, strict=True))
+
+    def _sparse_entries(
+        self, slots: np.ndarray, rows: np.ndarray, width: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(row, column, value)`` of the sparse rows ``rows`` of ``slots`` within the first
+        ``width`` columns; each distinct entry is read once, then repeated for its rows."""
+        distinct, of_row = np.unique(self.slot_entry[slots[rows]], return_inverse=True)
+        entries = [self.sparse[int(entry)] for entry in distinct]
+        lengths = np.array([len(i) for _, i in entries], dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        row_lengths = lengths[of_row]
+        ends = np.cumsum(row_lengths)
+        at = np.repeat(rows, row_lengths)
+        take = np.arange(ends[-1]) + np.repeat(starts[of_row] - (ends - row_lengths), row_lengths)
+        index = np.concatenate([i for _, i in entries])[take]
+        values = np.concatenate([v for v, _ in entries])[take]
+        keep = index < width
+        if not keep.all():
+            at, index, values = at[keep], index[keep], values[keep]
+        return at, index, values
 
     @property
     def nbytes(self) -> int:
@@ -423,18 +424,25 @@ class LearnerReplayBuffer(BaseBuffer):
         """A minibatch of every seed, ``[K, batch_size, ...]``."""
         return self._get_samples(self._draw(batch_size))
 
-    def sample_sparse(self, batch_size: int, max_fraction: float = 1.0) -> ReplayBufferSamples:
+    def sample_sparse(
+        self,
+        batch_size: int,
+        max_fraction: float = 1.0,
+        observations: bool = True,
+        next_observations: bool = True,
+    ) -> ReplayBufferSamples:
         """The minibatch :meth:`sample` would give (the same draws), with ``observations`` and
-        ``next_observations`` as :class:`SparseInputs` where no seed's minibatch touches more
-        than ``max_fraction`` of that input's columns, and as the dense ``[K, B, n]`` tensor
-        otherwise (always dense at the last step, where there is no next input)."""
+        ``next_observations`` (those asked for) as :class:`SparseInputs` where no seed's
+        minibatch touches more than ``max_fraction`` of that input's columns, and as the dense
+        ``[K, B, n]`` tensor otherwise (always dense at the last step, where there is no next
+        input)."""
         slots = self._draw(batch_size)
         memory, layout = self.memory, self.layout
-        obs = memory.sparse_inputs(layout, slots, max_fraction)
+        obs = memory.sparse_inputs(layout, slots, max_fraction) if observations else None
         if obs is None:
             obs = self.to_torch(memory.inputs(layout, slots))
         next_obs = None
-        if self.next_layout is not None:
+        if self.next_layout is not None and next_observations:
             next_obs = memory.sparse_inputs(self.next_layout, slots, max_fraction)
             if next_obs is None:
                 next_obs = self.to_torch(memory.inputs(self.next_layout, slots))
