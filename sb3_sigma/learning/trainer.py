@@ -212,7 +212,8 @@ class Trainer:
         plan = plan_episode(
             self.problem, self.layouts, self.learners, self.exploration, self.rngs, strict=False
         )
-        self._diverge(plan.diverged, at)
+        if any(plan.diverged):
+            self._diverge(plan.diverged, at)
         histories, actions, rewards = self._simulate(plan)
         self.memory.add(histories, actions, rewards, plan.sigmas, plan.rule_rows)
         self.iteration += 1
@@ -223,9 +224,11 @@ class Trainer:
                     learner.train(gradient_steps=1, batch_size=self.config.batch_size)
                     losses = learner.last_losses
                     finite = np.isfinite(losses)
-                    why = np.where(finite, "", f"agent {i} at t={t} has a non-finite loss")
-                    self._diverge(why, at)
-                    self.loss_sums[:, i, t] += np.where(finite, losses, 0.0)
+                    if not finite.all():
+                        why = np.where(finite, "", f"agent {i} at t={t} has a non-finite loss")
+                        self._diverge(why, at)
+                        losses = np.where(finite, losses, 0.0)
+                    self.loss_sums[:, i, t] += losses
             self.loss_counts += 1
         if self.iteration % self.config.target_update_interval == 0:
             for chain in self.learners:
