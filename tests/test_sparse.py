@@ -227,6 +227,7 @@ def test_save_and_load_round_trip_on_the_sparse_path(run, tmp_path):
     _, dense = chain(one, layouts, "off", seeds=(5,), sampling=(11,), hidden=100)
     tail.train(30, BATCH)  # the last step's learner: 2,710 inputs
     dense.train(30, BATCH)
+    tail.policy.optimizer.flush()  # the live state as the zip holds it
     tail.save(tmp_path / "tail.zip")
     stock = DQN.load(tmp_path / "tail.zip", device="cpu")  # SB3's own MlpPolicy and RMSprop
     assert type(stock.policy.optimizer) is th.optim.RMSprop
@@ -256,3 +257,23 @@ def test_auto_takes_the_sparse_path_for_wide_inputs_into_a_hidden_layer(memory, 
     assert tail.uses_sparse_inputs and isinstance(tail.policy.optimizer, LazyRMSprop)
     _, linear = chain(memory, layouts, "auto", hidden=0)
     assert not linear.uses_sparse_inputs
+
+
+def test_reading_or_checkpointing_the_state_never_changes_a_run(run):
+    """A learner whose state is read (a zip) or checkpointed and restored every step computes
+    bitwise what one left alone computes: the lazy decays stay pending in both."""
+    source, layouts = run
+    one = reordered(source, [np.arange(source.size)])
+    _, alone = chain(one, layouts, "on", seeds=(5,), sampling=(11,), hidden=100)
+    _, read = chain(one, layouts, "on", seeds=(5,), sampling=(11,), hidden=100)
+    _, restored = chain(one, layouts, "on", seeds=(5,), sampling=(11,), hidden=100)
+    for _ in range(20):
+        for learner in (alone, read, restored):
+            learner.train(1, BATCH)
+        read.export_seed(0)
+        restored.load_state_dict(restored.state_dict())
+    for other in (read, restored):
+        for a, b in zip(alone.policy.q_net.parameters(), other.policy.q_net.parameters(),
+                        strict=True):  # fmt: skip
+            assert th.equal(a, b)
+        assert_close_states(alone, other, rtol=0)

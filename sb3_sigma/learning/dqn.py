@@ -302,9 +302,12 @@ class NextStepDQN(DQN):
     def state_dict(self) -> dict:
         """Everything this learner needs to continue bit for bit (its checkpoint part), for the
         whole batch of seeds."""
+        optimizer = self.policy.optimizer
+        lazy = isinstance(optimizer, LazyRMSprop)
         return {
             "policy": self.policy.state_dict(),
-            "optimizer": self.policy.optimizer.state_dict(),
+            "optimizer": optimizer.pending_state_dict() if lazy else optimizer.state_dict(),
+            "lazy": lazy,
             "n_updates": self._n_updates,
             "replay": self.replay_buffer.state_dict(),
         }
@@ -312,7 +315,11 @@ class NextStepDQN(DQN):
     def load_state_dict(self, state: dict) -> None:
         """Restore :meth:`state_dict` (a checkpoint of a learner with SB3's unbatched policy,
         as written before seed batching, is read into K = 1)."""
-        self._set_policy_and_optimizer(state["policy"], state["optimizer"])
+        if state.get("lazy"):
+            self.policy.load_state_dict(state["policy"])
+            self.policy.optimizer.load_pending_state_dict(state["optimizer"])
+        else:
+            self._set_policy_and_optimizer(state["policy"], state["optimizer"])
         self._n_updates = state["n_updates"]
         self.replay_buffer.load_state_dict(state["replay"])
 

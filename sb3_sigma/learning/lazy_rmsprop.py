@@ -7,12 +7,13 @@ of seed k's minibatch has a zero gradient, and dense RMSprop (no momentum, not c
 decay) then only decays its square average, ``v <- alpha v``, and leaves the weight where it is
 (``w - lr * 0 / (sqrt(v) + eps) = w``). :class:`LazyRMSprop` records, per seed and column, the
 step at which ``v`` was last brought up to date and applies the ``k`` missed decays at once,
-``v <- alpha^k v``, when the column next has a gradient or when the state is read
-(:meth:`LazyRMSprop.state_dict`, which is what saving, exporting a seed and checkpoints call), so
-its state is always that of torch's RMSprop to float rounding (``alpha^k`` is one rounding where
-the dense optimizer makes k). A column that has a gradient in every step is updated bitwise as
-by torch's RMSprop, and every parameter without a column gradient is stepped by torch's RMSprop
-itself.
+``v <- alpha^k v``, when the column next has a gradient, or to a copy when the state is read
+(:meth:`LazyRMSprop.state_dict`, which is what saving and exporting a seed call; checkpoints
+keep the decays pending, :meth:`LazyRMSprop.pending_state_dict`), so what is read is always
+torch RMSprop's state to float rounding (``alpha^k`` is one rounding where the dense optimizer
+makes k), and reading it never changes a run. A column that has a gradient in every step is
+updated bitwise as by torch's RMSprop, and every parameter without a column gradient is stepped
+by torch's RMSprop itself.
 
 Each seed's columns are its own (``columns [K, M]``), so a seed's numbers never depend on the
 columns its batch companions touch: a padding column (``valid`` false) is left exactly as it was.
@@ -167,16 +168,44 @@ class LazyRMSprop(th.optim.RMSprop):
             self._flush(parameter)
 
     def state_dict(self) -> dict:
-        """torch RMSprop's state dict (after :meth:`flush`: nothing is left pending, so a run
-        continues from it, or from the state it was saved as, in exactly the same way)."""
-        self.flush()
-        return super().state_dict()
+        """torch RMSprop's state dict, every missed decay applied to a copy: reading the state
+        (saving, exporting a seed) never changes the live state, so it never changes a run's
+        numbers. (Call :meth:`flush` first for a live state equal to what is read.)"""
+        packed = super().state_dict()
+        order = [parameter for group in self.param_groups for parameter in group["params"]]
+        for index, parameter in enumerate(order):
+            if parameter in self._lazy and index in packed["state"]:
+                entry = dict(packed["state"][index])
+                entry["square_avg"] = self._flushed(parameter)
+                packed["state"][index] = entry
+        return packed
+
+    def _flushed(self, parameter: th.Tensor) -> th.Tensor:
+        state = self.state[parameter]
+        lag = int(state["step"]) - self._lazy[parameter]
+        decay = _decay(self._group_of[parameter]["alpha"], lag, state["square_avg"].dtype)
+        return state["square_avg"] * decay[:, None]
 
     def load_state_dict(self, state_dict: dict) -> None:
         """torch RMSprop's ``load_state_dict``; the loaded state has nothing pending."""
         super().load_state_dict(state_dict)
         for parameter, last in self._lazy.items():
             last.fill_(self._clock(parameter))
+
+    def pending_state_dict(self) -> dict:
+        """The live state with its decays still pending, and when each column was last brought
+        up to date: what a checkpoint holds, so that a resumed run rounds exactly as the
+        uninterrupted one (:meth:`load_pending_state_dict`)."""
+        return {
+            "optimizer": super().state_dict(),
+            "last": [last.clone() for last in self._lazy.values()],
+        }
+
+    def load_pending_state_dict(self, state: dict) -> None:
+        """Restore :meth:`pending_state_dict`."""
+        super().load_state_dict(state["optimizer"])
+        for last, saved in zip(self._lazy.values(), state["last"], strict=True):
+            last.copy_(saved)
 
 
 def column_major_(parameter: nn.Parameter) -> nn.Parameter:
