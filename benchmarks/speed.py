@@ -67,6 +67,19 @@ def label(settings: dict) -> str:
     return " ".join(parts)
 
 
+def timed(function, clock: dict, key: str):
+    """``function``, adding the seconds of every call to ``clock[key]``."""
+
+    def wrapper(*args, **kwargs):
+        start = time.perf_counter()
+        try:
+            return function(*args, **kwargs)
+        finally:
+            clock[key] += time.perf_counter() - start
+
+    return wrapper
+
+
 def measure(settings: dict, buffer_size: int, learning_starts: int, iterations: int) -> dict:
     """Run in the child process: fill the memory while training, then time ``iterations``."""
     from sb3_sigma.learning.config import RunConfig
@@ -76,18 +89,9 @@ def measure(settings: dict, buffer_size: int, learning_starts: int, iterations: 
 
     clock = {"train": 0.0, "sample": 0.0}
 
-    def timed(function, key):
-        def wrapper(*args, **kwargs):
-            start = time.perf_counter()
-            try:
-                return function(*args, **kwargs)
-            finally:
-                clock[key] += time.perf_counter() - start
-
-        return wrapper
-
-    NextStepDQN.train = timed(NextStepDQN.train, "train")
-    LearnerReplayBuffer.sample = timed(LearnerReplayBuffer.sample, "sample")
+    NextStepDQN.train = timed(NextStepDQN.train, clock, "train")
+    LearnerReplayBuffer.sample = timed(LearnerReplayBuffer.sample, clock, "sample")
+    LearnerReplayBuffer.sample_sparse = timed(LearnerReplayBuffer.sample_sparse, clock, "sample")
     config = RunConfig(
         **{"net": "small", **settings},
         buffer_size=buffer_size,
@@ -143,21 +147,13 @@ def measure_seeds(settings: dict, n_seeds: int, learning_starts: int, iterations
 
     clock = dict.fromkeys(("planning", "simulation", "memory", "minibatches", "train"), 0.0)
 
-    def timed(function, key):
-        def wrapper(*args, **kwargs):
-            start = time.perf_counter()
-            try:
-                return function(*args, **kwargs)
-            finally:
-                clock[key] += time.perf_counter() - start
-
-        return wrapper
-
-    trainer_module.plan_episode = timed(trainer_module.plan_episode, "planning")
-    Trainer._simulate = timed(Trainer._simulate, "simulation")
-    EpisodeMemory.add = timed(EpisodeMemory.add, "memory")
-    LearnerReplayBuffer.sample = timed(LearnerReplayBuffer.sample, "minibatches")
-    NextStepDQN.train = timed(NextStepDQN.train, "train")
+    trainer_module.plan_episode = timed(trainer_module.plan_episode, clock, "planning")
+    Trainer._simulate = timed(Trainer._simulate, clock, "simulation")
+    EpisodeMemory.add = timed(EpisodeMemory.add, clock, "memory")
+    buffer = LearnerReplayBuffer
+    buffer.sample = timed(buffer.sample, clock, "minibatches")
+    buffer.sample_sparse = timed(buffer.sample_sparse, clock, "minibatches")
+    NextStepDQN.train = timed(NextStepDQN.train, clock, "train")
     config = RunConfig(
         **{"net": "small", **settings}, buffer_size=20_000, learning_starts=learning_starts,
         progress=False,

@@ -76,6 +76,8 @@ class Trainer:
         self.folder = folder if isinstance(folder, RunFolder) else RunFolder(Path(folder))
         self.seeds = [config.seed] if seeds is None else [int(seed) for seed in seeds]
         K = len(self.seeds)
+        if len(set(self.seeds)) < K:
+            raise ConfigError(f"seeds {self.seeds} name a seed twice; name each once")
         if K > 1 and config.force_policy:
             raise ConfigError(
                 f"{flag('force_policy')} trains one seed per process; give one --seed (a sweep "
