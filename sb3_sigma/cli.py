@@ -249,7 +249,8 @@ COMMANDS: list[Command] = [
     ),
     Command(
         "report",
-        "write the thesis-style tables and learning curves of a sweep folder",
+        "write the thesis-style tables and learning curves of a sweep folder "
+        "(--export: copy its results into a folder to commit)",
         add_report_arguments,
         run_report,
     ),

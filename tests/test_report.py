@@ -10,10 +10,20 @@ import numpy as np
 import pytest
 
 from sb3_sigma.cli import main as cli_main
+from sb3_sigma.core.evaluation import OPTIMAL_TOLERANCE
 from sb3_sigma.experiments.experiment import load_experiment
 from sb3_sigma.experiments.report import (
+    AGREES,
+    CURVE_FILE,
+    DIFFERS,
+    Row,
+    RunRecord,
     bootstrap_mean_band,
     classify,
+    fisher_p_value,
+    read_curves,
+    row_budget_label,
+    verdict,
     wilson_interval,
     write_report,
 )
@@ -67,13 +77,27 @@ def independent_wilson(k: int, n: int) -> tuple[float, float]:
     return float(min(roots.real)), float(max(roots.real))
 
 
-def write_curves(run_dir: Path, values: list[float]) -> None:
+def first_optimal_step(configuration: str, seed: int) -> int | None:
+    """When a run of the fixture first reaches the optimum: optimal runs at 2,000 to 4,000."""
+    outcome = OUTCOMES[configuration][seed]
+    return 1000 * (2 + seed % 3) if outcome and outcome[0] else None
+
+
+def write_curves(run_dir: Path, values: list[float], first_optimal: int | None, flag: bool) -> None:
+    """Four evaluations; the exact value is within the optimality tolerance from
+    ``first_optimal`` on, just outside it before; ``flag``: log ``eval/optimal`` as the trainer
+    does (else the report falls back on the exact value)."""
     from torch.utils.tensorboard import SummaryWriter
 
     writer = SummaryWriter(str(run_dir / "tb"))
     for k, value in enumerate(values):
-        writer.add_scalar("eval/mean_reward", value, (k + 1) * 1000)
-        writer.add_scalar("eval/exact_value", value - 0.1, (k + 1) * 1000)
+        step = (k + 1) * 1000
+        optimal = first_optimal is not None and step >= first_optimal
+        exact = OPTIMUM - (0.5 if optimal else 2) * OPTIMAL_TOLERANCE
+        writer.add_scalar("eval/mean_reward", value, step)
+        writer.add_scalar("eval/exact_value", exact, step)
+        if flag:
+            writer.add_scalar("eval/optimal", float(optimal), step)
     writer.close()
 
 
@@ -102,7 +126,9 @@ def known_sweep(tmp_path_factory):
             "thesis_budget": False,
         }  # fmt: skip
         (run_dir / "results.json").write_text(json.dumps(results))
-        write_curves(run_dir, [-6.0, -6.0 + spec.seed, reward, reward])
+        first = first_optimal_step(spec.configuration, spec.seed)
+        write_curves(run_dir, [-6.0, -6.0 + spec.seed, reward, reward], first,
+                     flag=spec.configuration == "a")  # fmt: skip
         manifest.set(spec.name, status="finished")
     manifest.save()
     files = write_report(plan.out_dir)
@@ -145,19 +171,31 @@ def test_markdown_table_has_counts_intervals_thesis_and_budget(known_sweep):
     rewards_a = [o[2] for o in OUTCOMES["a"]]
     low, high = independent_wilson(3, 5)
     mean_std = f"{np.mean(rewards_a):.2f} ({np.std(rewards_a, ddof=1):.2f})"
+    p_a = independent_fisher(3, 5, 46, 50)
     row_a = (
-        f"| a | 5 | {mean_std} | 3 / 5 | [{low:.2f}, {high:.2f}] | 4.57 (2.59) | 46 / 50 | "
-        "[0.81, 0.97] | quick (not thesis): 4,000 it, lr 0.01, reward x0.1 |"
+        f"| a | 5 | 3 / 5 | [{low:.2f}, {high:.2f}] | 46 / 50 | [0.81, 0.97] | {p_a:.3g} | "
+        f"{verdict(p_a)} | {mean_std} | 4.57 (2.59) | median 3,000 (3 of 5 reached it) | "
+        "quick budget: NOT the thesis budget (4,000 iterations, 5 seeds) |"
     )
     assert row_a in text
     low, high = independent_wilson(2, 4)
-    assert "| b | 4 (+1 unfinished) |" in text and f"| 2 / 4 | [{low:.2f}, {high:.2f}] |" in text
+    assert f"| b | 4 (+1 unfinished) | 2 / 4 | [{low:.2f}, {high:.2f}] | - | - | - | - |" in text
+    assert (
+        "| - | median 2,500 (2 of 4 reached it) | quick budget: NOT the thesis budget (4,000 "
+        "iterations, 5 seeds) |" in text
+    )
     low, high = independent_wilson(5, 9)
     t_low, t_high = independent_wilson(45, 50)
+    p_g = independent_fisher(5, 9, 45, 50)
     assert (
-        f"| 5 / 9 | [{low:.2f}, {high:.2f}] | 4.36 (3.15) | 45 / 50 | [{t_low:.2f}, {t_high:.2f}]"
-        in text
+        f"| **g** (all) | 9 (+1 unfinished) | 5 / 9 | [{low:.2f}, {high:.2f}] | 45 / 50 | "
+        f"[{t_low:.2f}, {t_high:.2f}] | {p_g:.3g} | {DIFFERS} |" in text
     )
+    assert (
+        "median 3,000 (5 of 9 reached it) | quick budget: NOT the thesis budget (4,000 "
+        "iterations, 5 seeds x 2 configurations) |" in text
+    )
+    assert "report written" not in text  # nothing depends on when or where it was written
     assert "| a | 3 | 1 | 1 | 0 |" in text  # optimal, sub-optimal eq., not eq., unfinished
     assert "| b | 2 | 0 | 2 | 1 |" in text
     assert "| g | 5 | 1 | 3 | 1 |" in text
@@ -182,6 +220,14 @@ def test_csv_tables_hold_the_same_numbers(known_sweep):
     assert a["iterations"] == "4000" and a["learning_rate"] == "0.01"
     assert a["reward_scale"] == "0.1" and a["budget"] == "quick"
     assert a["thesis_budget"] == "False" and "NOT the thesis budget" in a["note"]
+    assert a["budget_label"] == "quick budget: NOT the thesis budget (4,000 iterations, 5 seeds)"
+    assert float(a["fisher_p"]) == pytest.approx(independent_fisher(3, 5, 46, 50), rel=1e-5)
+    assert a["verdict"] == verdict(float(a["fisher_p"]))
+    assert (a["first_optimal_median"], a["first_optimal_reached"], a["first_optimal_runs"]) == (
+        "3000", "3", "5",
+    )  # fmt: skip
+    assert rows["b"]["verdict"] == "" and rows["b"]["first_optimal_median"] == "2500"
+    assert rows["g"]["verdict"] == DIFFERS
     assert rows["b"]["unfinished"] == "1" and rows["g"]["kind"] == "group"
     assert rows["g"]["runs"] == "9" and rows["g"]["thesis_optimal"] == "45"
     runs = read_runs_csv(out / "report" / "known-runs.csv")
@@ -190,6 +236,11 @@ def test_csv_tables_hold_the_same_numbers(known_sweep):
     assert runs["b-s0"]["class"] == "optimal"
     assert runs["b-s4"]["status"] == "failed" and "it broke here" in runs["b-s4"]["error"]
     assert {row["thesis_budget"] for row in runs.values()} == {"False"}
+    assert runs["a-s2"]["first_optimal_iteration"] == "4000"
+    assert runs["b-s1"]["first_optimal_iteration"] == "3000"  # from the exact value: no flag
+    assert runs["a-s3"]["first_optimal_iteration"] == "never"
+    assert runs["b-s4"]["first_optimal_iteration"] == ""  # failed: no curve
+    assert {runs[f"a-s{seed}"]["budget_label"] for seed in range(5)} == {a["budget_label"]}
 
 
 def test_learning_curve_pngs(known_sweep):
@@ -228,4 +279,87 @@ def test_thesis_budget_is_labelled_as_such(tmp_path):
     results = {"mean_reward": 5.1, "optimal": True, "equilibrium": True, "iterations": 10**6}
     (run_dir / "results.json").write_text(json.dumps(results))
     text = write_report(plan.out_dir)[0].read_text()
-    assert "NOT the thesis budget" not in text and "| thesis: 1,000,000 it" in text
+    assert "NOT the thesis budget" not in text
+    assert "| thesis settings, 1,000,000 iterations, 1 seed |" in text
+
+
+def independent_fisher(k1: int, n1: int, k2: int, n2: int) -> float:
+    """Two-sided Fisher exact p by hand: the hypergeometric probabilities of every table with the
+    same margins that is no more likely than the observed one."""
+    total, successes = n1 + n2, k1 + k2
+
+    def probability(k: int) -> float:
+        return math.comb(n1, k) * math.comb(n2, successes - k) / math.comb(total, successes)
+
+    observed = probability(k1)
+    tables = range(max(0, successes - n2), min(n1, successes) + 1)
+    return sum(p for p in map(probability, tables) if p <= observed * (1 + 1e-7))
+
+
+def test_fisher_exact_p_value_and_verdict():
+    assert fisher_p_value(3, 5, 46, 50) == pytest.approx(0.08641611194330392, rel=1e-12)
+    for k1, n1, k2, n2 in ((3, 5, 46, 50), (0, 5, 44, 50), (8, 8, 46, 50), (1, 3, 2, 9)):
+        assert fisher_p_value(k1, n1, k2, n2) == pytest.approx(
+            independent_fisher(k1, n1, k2, n2), rel=1e-9
+        )
+    assert fisher_p_value(46, 50, 46, 50) == pytest.approx(1.0)
+    assert math.isnan(fisher_p_value(0, 0, 46, 50))
+    assert verdict(fisher_p_value(3, 5, 46, 50)) == AGREES == "agrees (p >= 0.05)"
+    assert verdict(fisher_p_value(0, 5, 44, 50)) == DIFFERS == "differs (p < 0.05)"
+    assert verdict(0.05) == AGREES and verdict(math.nan) == "-"
+
+
+def label(manifest: dict, seeds: int, **settings) -> str:
+    config = RunConfig(**settings).to_dict()
+    runs = [
+        RunRecord(f"a-s{seed}", "a", None, seed, Path("."), "finished", None, config)
+        for seed in range(seeds)
+    ]
+    return row_budget_label(manifest, Row("a", "configuration", runs, None))
+
+
+def test_budget_labels_cannot_be_misread():
+    thesis = {"budget": "thesis", "thesis_budget": True}
+    shortened = {"budget": "thesis", "thesis_budget": False}
+    assert label(thesis, 50) == "thesis settings, 1,000,000 iterations, 50 seeds"
+    assert label(thesis, 8) == "thesis settings, 1,000,000 iterations, 8 seeds"
+    assert label(shortened, 8, iterations=300_000) == (
+        "thesis settings, 300,000 of the thesis's 1,000,000 iterations, 8 seeds"
+    )
+    assert label(shortened, 8, iterations=300_000, eval_interval=500) == (
+        "thesis budget with changed settings: NOT the thesis budget (300,000 iterations, 8 seeds)"
+    )
+    quick = {"budget": "quick", "thesis_budget": False}
+    assert label(quick, 4, iterations=8000, learning_rate=0.01, reward_scale=0.1) == (
+        "quick budget: NOT the thesis budget (8,000 iterations, 4 seeds)"
+    )
+
+
+def test_export_then_regenerate_gives_the_same_tables(known_sweep, tmp_path, capsys):
+    out, _ = known_sweep
+    export = tmp_path / "results" / "known"
+    assert cli_main(["report", str(out), "--export", str(export)]) == 0
+    assert "exported" in capsys.readouterr().out
+    files = {p.relative_to(export).as_posix() for p in export.rglob("*") if p.is_file()}
+    assert "sweep.json" in files and "a-s0/results.json" in files and "a-s0/config.json" in files
+    assert f"a-s0/{CURVE_FILE}" in files and "report/known.md" in files
+    assert "report/curves-group-g.png" in files
+    assert not any("tb" in Path(f).parts or f.endswith(".pt") for f in files)
+    assert "b-s4/results.json" not in files  # the failed run has no results
+    manifest = json.loads((export / "sweep.json").read_text())
+    assert "arguments" not in manifest["runs"]["a-s0"]
+    assert manifest["runs"]["b-s4"]["status"] == "failed"
+    curves = read_curves(export / "a-s1")
+    for tag, (steps, values) in read_curves(out / "a-s1").items():
+        assert np.array_equal(curves[tag][0], steps) and np.array_equal(curves[tag][1], values)
+    again = tmp_path / "again"
+    write_report(export, again)  # from the export alone
+    for name in ("known.md", "known.csv", "known-runs.csv"):
+        sweep_text = (out / "report" / name).read_text()
+        assert (export / "report" / name).read_text() == sweep_text
+        assert (again / name).read_text() == sweep_text
+    before = {f: (export / f).read_bytes() for f in files if not f.startswith("report/")}
+    cli_main(["report", str(export / ".." / "known"), "--export", str(tmp_path / "second")])
+    for f, data in before.items():  # an export of an export holds the same files
+        if f != "sweep.json":
+            assert (tmp_path / "second" / f).read_bytes() == data

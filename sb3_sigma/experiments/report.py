@@ -1,41 +1,75 @@
 """Reports of a sweep folder: thesis-style tables (Markdown, CSV) and learning-curve figures.
 
 ``sb3-sigma report SWEEP_DIR`` reads the manifest ``sweep.json`` written by ``sb3-sigma sweep``,
-each run's ``results.json`` and ``config.json``, and its TensorBoard events (``tb/``, tags
-``eval/mean_reward`` and ``eval/exact_value``), and writes into ``SWEEP_DIR/report/``:
+each run's ``results.json`` and ``config.json``, and its evaluation curve (the TensorBoard events
+in ``tb/``, tags ``eval/mean_reward``, ``eval/exact_value`` and ``eval/optimal``, or where a run has
+no ``tb/``, the ``eval.csv.gz`` of an export), and writes into ``SWEEP_DIR/report/``:
 
-- ``<experiment>.md`` and ``<experiment>.csv``: per configuration (and per group, Table 9.3) the
-  mean final reward (std over runs), runs that found the optimum / N with a 95% Wilson interval,
-  the thesis's numbers beside them (SPEC section 6) and the budget actually used;
+- ``<experiment>.md`` and ``<experiment>.csv``: per configuration (and per group, Table 9.3) its
+  budget, runs that found the optimum / N with a 95% Wilson interval beside the thesis's, a
+  two-sided Fisher exact test of the two proportions and its verdict, the mean final reward (std
+  over runs) beside the thesis's (SPEC section 6), the median iteration at which runs first
+  reached the optimum, the final policies' classes and the budget actually used;
 - ``<experiment>-runs.csv``: every run's final policy classified as optimal, sub-optimal
-  equilibrium or not an equilibrium (the exact flags of ``results.json``, computed by the core);
+  equilibrium or not an equilibrium (the exact flags of ``results.json``, computed by the core),
+  and the iteration at which it first reached the optimum;
 - ``curves-<configuration>.png`` (and ``curves-group-<group>.png``): like thesis Figs. 6.1 to 9.4,
   one line per run of the evaluation reward and of the exact value against iterations, and their
   mean with a bootstrap 95% confidence band.
 
-Runs of a budget other than the thesis's say so in every table, CSV row and figure title.
+Every table row, CSV row and figure title states its budget (:func:`row_budget_label`): "thesis
+settings, 1,000,000 iterations, 50 seeds", "thesis settings, 300,000 of the thesis's 1,000,000
+iterations, 8 seeds", or that it is NOT the thesis budget.
+
+``sb3-sigma report SWEEP_DIR --export DIR`` (:func:`export_results`) first copies what the report
+needs into a small folder meant to be committed (``experiments/results/<table>/``): the manifest,
+the experiment file's copy and per run its ``results.json``, ``config.json`` and ``eval.csv.gz``,
+and writes the report there; ``sb3-sigma report DIR`` regenerates the same tables from it alone.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import datetime as _dt
+import dataclasses
+import gzip
+import io
 import json
 import math
+import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import ReportError
+from ..core.evaluation import OPTIMAL_TOLERANCE
+from ..errors import ConfigError, ReportError
+from ..learning.config import DEFAULTS, RunConfig, is_thesis_budget
 from ..learning.runs import RunFolder
+from .experiment import budget_text
 from .sweep import MANIFEST, NOT_THESIS_NOTE
 
 #: z of a two-sided 95% interval.
 Z_95 = 1.959963984540054
+#: The tags plotted, a panel each.
 TAGS = ("eval/mean_reward", "eval/exact_value")
+#: The tags of a run's evaluation curve the report reads, and their columns in ``eval.csv.gz``.
+CURVE_COLUMNS = {
+    "eval/mean_reward": "mean_reward",
+    "eval/exact_value": "exact_value",
+    "eval/optimal": "optimal",
+}
+#: A run's evaluation curve in an export (where it has no TensorBoard events).
+CURVE_FILE = "eval.csv.gz"
+#: Manifest entries of a run an export leaves out: how it was started, with this machine's paths
+#: (its ``config.json`` holds every setting).
+UNEXPORTED_RUN_KEYS = ("arguments", "command")
+#: The verdict of the Fisher exact test at this level.
+SIGNIFICANCE = 0.05
+AGREES = "agrees (p >= 0.05)"
+DIFFERS = "differs (p < 0.05)"
 TAG_TITLES = {
     "eval/mean_reward": "evaluation reward (greedy episodes)",
     "eval/exact_value": "exact value of the greedy policy",
@@ -65,6 +99,54 @@ def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, flo
     centre = (p + z * z / (2 * n)) / denominator
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denominator
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def fisher_p_value(successes: int, n: int, other_successes: int, other_n: int) -> float:
+    """Two-sided Fisher exact test that two binomial proportions are equal (``scipy``).
+
+    :param successes: our optimal runs, of ``n``.
+    :param other_successes: the thesis's optimal runs, of ``other_n``.
+    :return: the p-value; ``nan`` when either ``n`` is 0.
+    """
+    if n == 0 or other_n == 0:
+        return math.nan
+    from scipy.stats import fisher_exact
+
+    table = [[successes, n - successes], [other_successes, other_n - other_successes]]
+    _, p_value = fisher_exact(table, alternative="two-sided")
+    return float(p_value)
+
+
+def verdict(p_value: float) -> str:
+    """:data:`AGREES` when ``p_value >= 0.05``, :data:`DIFFERS` below, ``-`` for ``nan``."""
+    if math.isnan(p_value):
+        return "-"
+    return AGREES if p_value >= SIGNIFICANCE else DIFFERS
+
+
+def first_optimal_iteration(
+    curves: dict[str, tuple[np.ndarray, np.ndarray]], optimum: float | None
+) -> float | None:
+    """The first evaluation at which the run's greedy policy was optimal.
+
+    Optimal as in ``results.json``: the trainer's ``eval/optimal`` flag, or for a curve without
+    it, an exact value within :data:`~sb3_sigma.core.evaluation.OPTIMAL_TOLERANCE` of the optimum.
+
+    :param curves: the run's curves (:func:`read_curves`).
+    :param optimum: the optimal value, ``None`` when unknown.
+    :return: the iteration; ``math.inf`` when no evaluation was optimal; ``None`` when it cannot
+        be told (no curve, or the optimum is unknown).
+    """
+    if "eval/optimal" in curves:
+        steps, flags = curves["eval/optimal"]
+        reached = flags > 0.5
+    elif optimum is not None and "eval/exact_value" in curves:
+        steps, values = curves["eval/exact_value"]
+        reached = values >= optimum - OPTIMAL_TOLERANCE
+    else:
+        return None
+    hits = np.flatnonzero(reached)
+    return float(steps[hits[0]]) if hits.size else math.inf
 
 
 def bootstrap_mean_band(
@@ -123,6 +205,24 @@ class RunRecord:
     def __post_init__(self) -> None:
         if self.results is not None and self.results.get("status") == "diverged":
             self.status, self.error = "diverged", self.results.get("error")
+
+    @cached_property
+    def curves(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """The run's evaluation curves (:func:`read_curves`), read once."""
+        return read_curves(self.run_dir)
+
+    @cached_property
+    def run_config(self) -> RunConfig | None:
+        """Its ``config.json`` as a :class:`RunConfig`; ``None`` when missing or not readable."""
+        try:
+            return None if self.config is None else RunConfig.from_dict(self.config)
+        except (ConfigError, TypeError):
+            return None
+
+    def first_optimal(self) -> float | None:
+        """:func:`first_optimal_iteration` of its curves."""
+        optimum = (self.results or {}).get("optimum")
+        return first_optimal_iteration(self.curves, None if optimum is None else float(optimum))
 
 
 @dataclass
@@ -224,6 +324,16 @@ class Row:
     def unfinished(self) -> int:
         return len(self.runs) - len(self.finished)
 
+    def first_optimal(self) -> tuple[list[float], int]:
+        """When the finished runs first reached the optimum.
+
+        :return: the iterations of the runs that did, and how many finished runs could be told
+            (they have a curve and a known optimum).
+        """
+        firsts = [run.first_optimal() for run in self.finished]
+        told = [first for first in firsts if first is not None]
+        return [first for first in told if not math.isinf(first)], len(told)
+
     def budget(self) -> dict[str, str]:
         """Each budget setting's value(s) over the finished runs (a range where they differ)."""
         used = {}
@@ -280,6 +390,49 @@ def _interval_text(low: float, high: float) -> str:
     return "-" if math.isnan(low) else f"[{low:.2f}, {high:.2f}]"
 
 
+def _seeds_text(row: Row) -> str:
+    """``50 seeds``; for a group, ``10 seeds x 5 configurations`` (or ``N runs``)."""
+    per_configuration: dict[str, int] = {}
+    for run in row.runs:
+        per_configuration[run.configuration] = per_configuration.get(run.configuration, 0) + 1
+    counts = set(per_configuration.values())
+    if len(counts) != 1:
+        return f"{len(row.runs)} runs"
+    seeds = counts.pop()
+    text = f"{seeds:,} seed" + "s" * (seeds != 1)
+    if len(per_configuration) > 1:
+        text += f" x {len(per_configuration)} configurations"
+    return text
+
+
+def row_budget_label(manifest: dict, row: Row) -> str:
+    """The budget of a row's runs, in words that cannot be misread.
+
+    Runs whose budget settings (:func:`~sb3_sigma.learning.config.is_thesis_budget`) are the
+    thesis's, but perhaps for the number of iterations, have "thesis settings, 1,000,000
+    iterations, 50 seeds" or "thesis settings, 300,000 of the thesis's 1,000,000 iterations, 8
+    seeds"; any other budget says that it is NOT the thesis budget.
+
+    :param manifest: the sweep's manifest (budget name and flag, for runs without a config).
+    :param row: the row; its runs' ``config.json`` are read.
+    """
+    seeds, budget = _seeds_text(row), manifest.get("budget", "?")
+    configs = [run.run_config for run in row.runs if run.run_config is not None]
+    if not configs:
+        return f"{budget_text(budget, bool(manifest.get('thesis_budget')))}, {seeds}"
+    iterations = _range([config.iterations for config in configs])
+    thesis_iterations = _number(DEFAULTS.iterations)
+    thesis_settings = all(
+        is_thesis_budget(dataclasses.replace(config, iterations=DEFAULTS.iterations))
+        for config in configs
+    )
+    if not thesis_settings:
+        return f"{budget_text(budget, False)} ({iterations} iterations, {seeds})"
+    if iterations != thesis_iterations:
+        iterations = f"{iterations} of the thesis's {thesis_iterations}"
+    return f"thesis settings, {iterations} iterations, {seeds}"
+
+
 def budget_label(manifest: dict) -> str:
     """``thesis budget``, or the budget's name in capitals and that it is not the thesis's."""
     if manifest.get("thesis_budget"):
@@ -291,56 +444,99 @@ def budget_label(manifest: dict) -> str:
     return f"{label}: {NOT_THESIS_NOTE}"
 
 
+def _header_label(manifest: dict, labels: list[str]) -> str:
+    """The report's budget line: the rows' labels when all have the thesis's settings."""
+    if labels and all(label.startswith("thesis settings") for label in labels):
+        return "; ".join(dict.fromkeys(labels))
+    return budget_label(manifest)
+
+
+def _p_text(p_value: float) -> str:
+    return "-" if math.isnan(p_value) else f"{p_value:.3g}"
+
+
+def _first_optimal_text(row: Row) -> str:
+    """``median 123,000 (7 of 8 reached it)``, ``never (0 of 8 reached it)``, or ``-``."""
+    reached, told = row.first_optimal()
+    if not told:
+        return "-"
+    median = f"median {_number(float(np.median(reached)))}" if reached else "never"
+    return f"{median} ({len(reached)} of {told} reached it)"
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """A row's numbers beside the thesis's, as the tables show them."""
+
+    n: int
+    mean: float
+    std: float
+    low: float
+    high: float
+    thesis_low: float
+    thesis_high: float
+    p_value: float
+
+    @classmethod
+    def of(cls, row: Row) -> Comparison:
+        """:param row: the row; its finished runs against its thesis numbers (if any)."""
+        mean, std = _mean_std(row.rewards)
+        n, thesis = len(row.finished), row.thesis or {}
+        low, high = wilson_interval(row.n_optimal, n)
+        if thesis:
+            t_low, t_high = wilson_interval(thesis["optimal"], thesis["runs"])
+            p_value = fisher_p_value(row.n_optimal, n, thesis["optimal"], thesis["runs"])
+        else:
+            t_low = t_high = p_value = math.nan
+        return cls(n, mean, std, low, high, t_low, t_high, p_value)
+
+
 def markdown_table(sweep: Sweep, rows: list[Row], figures: dict[str, str]) -> str:
-    """The whole Markdown report."""
+    """The whole Markdown report (nothing in it depends on where or when it is written)."""
     manifest = sweep.manifest
+    labels = [row_budget_label(manifest, row) for row in rows]
     lines = [
         f"# {manifest.get('title', sweep.name)}: reproduction",
         "",
-        f"**{budget_label(manifest)}.**" if not manifest.get("thesis_budget") else "",
+        f"**{_header_label(manifest, labels)}.**",
         "",
-        f"Sweep `{sweep.path}` (experiment `{sweep.name}`, budget `{manifest.get('budget')}`, "
-        f"engine `{manifest.get('engine')}`), report written "
-        f"{_dt.datetime.now().astimezone().isoformat(timespec='seconds')}. Mean final reward = "
-        "mean over runs of each run's final evaluation (greedy episodes), std over runs (ddof 1); "
-        "optimal = the exact value of the final greedy policy equals the optimum. Thesis: 50 runs "
-        "of 1,000,000 iterations each.",
+        f"Experiment `{sweep.name}`, budget `{manifest.get('budget')}`, engine "
+        f"`{manifest.get('engine')}`. Mean final reward = mean over runs of each run's final "
+        "evaluation (greedy episodes), std over runs (ddof 1); optimal = the exact value of the "
+        "final greedy policy equals the optimum. Thesis: 50 runs of 1,000,000 iterations each. "
+        "Fisher p = two-sided Fisher exact test of our optimal / N against the thesis's; verdict "
+        f"{AGREES} or {DIFFERS}. First optimal = the median, over the runs that reached it, of "
+        "the first evaluation at which the greedy policy was optimal.",
         "",
-        "| configuration | runs | mean final reward (std) | optimal / N | 95% Wilson | "
-        "thesis mean (std) | thesis optimal / N | thesis 95% Wilson | budget |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| configuration | runs | optimal / N | 95% Wilson | thesis optimal / N | "
+        "thesis 95% Wilson | Fisher p | verdict | mean final reward (std) | thesis mean (std) | "
+        "first optimal | budget |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for row in rows:
-        mean, std = _mean_std(row.rewards)
-        n = len(row.finished)
-        low, high = wilson_interval(row.n_optimal, n)
-        thesis = row.thesis
+    for row, label in zip(rows, labels, strict=True):
+        c, thesis = Comparison.of(row), row.thesis
         if thesis:
-            t_low, t_high = wilson_interval(thesis["optimal"], thesis["runs"])
-            thesis_cells = [
-                f"{thesis['mean']:.2f} ({thesis['std']:.2f})",
-                f"{thesis['optimal']} / {thesis['runs']}",
-                _interval_text(t_low, t_high),
-            ]
+            thesis_optimal = f"{thesis['optimal']} / {thesis['runs']}"
+            thesis_mean = f"{thesis['mean']:.2f} ({thesis['std']:.2f})"
         else:
-            thesis_cells = ["-", "-", "-"]
+            thesis_optimal = thesis_mean = "-"
         name = row.name if row.kind == "configuration" else f"**{row.name}** (all)"
         unfinished = f" (+{row.unfinished} unfinished)" if row.unfinished else ""
-        lines.append(
-            "| "
-            + " | ".join(
-                [
-                    name,
-                    f"{n}{unfinished}",
-                    f"{_fmt(mean)} ({_fmt(std)})",
-                    f"{row.n_optimal} / {n}",
-                    _interval_text(low, high),
-                    *thesis_cells,
-                    _budget_cell(manifest, row),
-                ]
-            )
-            + " |"
-        )
+        cells = [
+            name,
+            f"{c.n}{unfinished}",
+            f"{row.n_optimal} / {c.n}",
+            _interval_text(c.low, c.high),
+            thesis_optimal,
+            _interval_text(c.thesis_low, c.thesis_high),
+            _p_text(c.p_value),
+            verdict(c.p_value),
+            f"{_fmt(c.mean)} ({_fmt(c.std)})",
+            thesis_mean,
+            _first_optimal_text(row),
+            label,
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
     lines += [
         "",
         "## Final policies (exact, from the core)",
@@ -382,50 +578,38 @@ def markdown_table(sweep: Sweep, rows: list[Row], figures: dict[str, str]) -> st
     return "\n".join(lines).replace("\n\n\n", "\n\n") + "\n"
 
 
-def _budget_cell(manifest: dict, row: Row) -> str:
-    budget = row.budget()
-    label = "thesis" if manifest.get("thesis_budget") else f"{manifest.get('budget')} (not thesis)"
-    return (
-        f"{label}: {budget['iterations']} it, lr {budget['learning_rate']}, "
-        f"reward x{budget['reward_scale']}"
-    )
-
-
 CSV_COLUMNS = (
-    "experiment", "row", "kind", "budget", "thesis_budget", "runs", "unfinished", "mean_reward",
-    "std_reward", "optimal", "wilson_low", "wilson_high", "sub_optimal_equilibrium",
+    "experiment", "row", "kind", "budget_label", "budget", "thesis_budget", "runs", "unfinished",
+    "mean_reward", "std_reward", "optimal", "wilson_low", "wilson_high", "sub_optimal_equilibrium",
     "not_equilibrium", "equilibrium_optimum_unknown", "thesis_mean", "thesis_std",
-    "thesis_optimal", "thesis_runs", "thesis_wilson_low", "thesis_wilson_high",
+    "thesis_optimal", "thesis_runs", "thesis_wilson_low", "thesis_wilson_high", "fisher_p",
+    "verdict", "first_optimal_median", "first_optimal_reached", "first_optimal_runs",
     *BUDGET_COLUMNS, "mean_wall_seconds", "note",
 )  # fmt: skip
 
 
 def csv_rows(sweep: Sweep, rows: list[Row]) -> list[dict]:
+    """The table's rows as :data:`CSV_COLUMNS`, the same numbers as the Markdown."""
     manifest, records = sweep.manifest, []
     for row in rows:
-        mean, std = _mean_std(row.rewards)
-        n = len(row.finished)
-        low, high = wilson_interval(row.n_optimal, n)
-        counts = row.counts()
-        thesis = row.thesis or {}
-        t_low, t_high = (
-            wilson_interval(thesis["optimal"], thesis["runs"]) if thesis else (math.nan,) * 2
-        )
+        c, counts, thesis = Comparison.of(row), row.counts(), row.thesis or {}
+        reached, told = row.first_optimal()
         walls = [r.results.get("wall_seconds", math.nan) for r in row.finished]
         records.append(
             {
                 "experiment": sweep.name,
                 "row": row.name,
                 "kind": row.kind,
+                "budget_label": row_budget_label(manifest, row),
                 "budget": manifest.get("budget"),
                 "thesis_budget": bool(manifest.get("thesis_budget")),
-                "runs": n,
+                "runs": c.n,
                 "unfinished": row.unfinished,
-                "mean_reward": _csv(mean),
-                "std_reward": _csv(std),
+                "mean_reward": _csv(c.mean),
+                "std_reward": _csv(c.std),
                 "optimal": counts["optimal"],
-                "wilson_low": _csv(low),
-                "wilson_high": _csv(high),
+                "wilson_low": _csv(c.low),
+                "wilson_high": _csv(c.high),
                 "sub_optimal_equilibrium": counts["sub-optimal equilibrium"],
                 "not_equilibrium": counts["not an equilibrium"],
                 "equilibrium_optimum_unknown": counts[UNKNOWN_OPTIMUM],
@@ -433,8 +617,15 @@ def csv_rows(sweep: Sweep, rows: list[Row]) -> list[dict]:
                 "thesis_std": thesis.get("std", ""),
                 "thesis_optimal": thesis.get("optimal", ""),
                 "thesis_runs": thesis.get("runs", ""),
-                "thesis_wilson_low": _csv(t_low),
-                "thesis_wilson_high": _csv(t_high),
+                "thesis_wilson_low": _csv(c.thesis_low),
+                "thesis_wilson_high": _csv(c.thesis_high),
+                "fisher_p": _csv(c.p_value),
+                "verdict": "" if math.isnan(c.p_value) else verdict(c.p_value),
+                "first_optimal_median": _number(float(np.median(reached))).replace(",", "")
+                if reached
+                else "",
+                "first_optimal_reached": len(reached) if told else "",
+                "first_optimal_runs": told or "",
                 **{k: v.replace(",", "") if v != "-" else "" for k, v in row.budget().items()},
                 "mean_wall_seconds": _csv(float(np.mean(walls)) if walls else math.nan),
                 "note": "thesis budget" if manifest.get("thesis_budget") else NOT_THESIS_NOTE,
@@ -454,14 +645,21 @@ RESULT_COLUMNS = (
 RUN_COLUMNS = (
     "run", "configuration", "group", "seed", "status", "class", "mean_reward", "std_reward",
     "exact_value", "optimal", "equilibrium", "iterations", "force_phase_iterations",
-    "wall_seconds", "budget", "thesis_budget", "error",
+    "first_optimal_iteration", "wall_seconds", "budget_label", "budget", "thesis_budget", "error",
 )  # fmt: skip
 
 
-def run_rows(sweep: Sweep) -> list[dict]:
+def run_rows(sweep: Sweep, rows: list[Row]) -> list[dict]:
+    """One record per run (:data:`RUN_COLUMNS`); its budget label is its configuration row's."""
+    labels = {
+        row.name: row_budget_label(sweep.manifest, row)
+        for row in rows
+        if row.kind == "configuration"
+    }
     records = []
     for run in sweep.runs:
         results = run.results or {}
+        first = run.first_optimal()
         records.append(
             {
                 "run": run.name,
@@ -471,6 +669,10 @@ def run_rows(sweep: Sweep) -> list[dict]:
                 "status": "finished" if run.finished else run.status,
                 "class": classify(results) if run.finished else "",
                 **{key: results.get(key, "") for key in RESULT_COLUMNS},
+                "first_optimal_iteration": (
+                    "" if first is None else "never" if math.isinf(first) else int(first)
+                ),
+                "budget_label": labels.get(run.configuration, ""),
                 "budget": sweep.manifest.get("budget"),
                 "thesis_budget": bool(sweep.manifest.get("thesis_budget")),
                 "error": "" if run.finished else _last_line(run.error),
@@ -496,17 +698,20 @@ def write_csv(path: Path, columns: Sequence[str], records: list[dict]) -> None:
 
 
 def read_curves(run_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """The run's ``eval/mean_reward`` and ``eval/exact_value`` as (iterations, values)."""
+    """The run's evaluation curves (the tags of :data:`CURVE_COLUMNS` it has) as (iterations,
+    values): from its TensorBoard events, or where it has no ``tb/``, from its
+    :data:`CURVE_FILE` (:func:`read_curve_csv`); ``{}`` when it has neither."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     tb = RunFolder(run_dir).tensorboard
     if not tb.is_dir():
-        return {}
+        csv_file = Path(run_dir) / CURVE_FILE
+        return read_curve_csv(csv_file) if csv_file.is_file() else {}
     events = EventAccumulator(str(tb), size_guidance={"scalars": 0})
     events.Reload()
     available = set(events.Tags().get("scalars", []))
     curves = {}
-    for tag in TAGS:
+    for tag in CURVE_COLUMNS:
         if tag in available:
             scalars = events.Scalars(tag)
             steps = np.array([s.step for s in scalars], dtype=np.int64)
@@ -515,6 +720,40 @@ def read_curves(run_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
             last = {int(step): value for step, value in zip(steps, values, strict=True)}
             order = sorted(last)
             curves[tag] = (np.array(order), np.array([last[s] for s in order]))
+    return curves
+
+
+def _value_text(value: float) -> str:
+    """A TensorBoard value (a float32) in the fewest digits that give it back."""
+    return np.format_float_positional(np.float32(value), unique=True, trim="-")
+
+
+def write_curve_csv(path: Path, curves: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+    """Write curves as a gzipped CSV: ``iteration`` and a column per tag (:data:`CURVE_COLUMNS`),
+    empty where a tag has no value at that iteration; the same bytes for the same curves."""
+    tags = [tag for tag in CURVE_COLUMNS if tag in curves]
+    steps, values = _aligned([curves[tag] for tag in tags])
+    text = io.StringIO()
+    writer = csv.writer(text, lineterminator="\n")
+    writer.writerow(["iteration", *(CURVE_COLUMNS[tag] for tag in tags)])
+    for k, step in enumerate(steps):
+        cells = ["" if math.isnan(v) else _value_text(v) for v in values[:, k]]
+        writer.writerow([int(step), *cells])
+    path.write_bytes(gzip.compress(text.getvalue().encode(), mtime=0))
+
+
+def read_curve_csv(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Curves written by :func:`write_curve_csv`, the same numbers as from the events (float32)."""
+    with gzip.open(path, "rt", newline="") as handle:
+        records = list(csv.DictReader(handle))
+    curves = {}
+    for tag, column in CURVE_COLUMNS.items():
+        if not records or column not in records[0]:
+            continue
+        pairs = [(int(r["iteration"]), float(r[column])) for r in records if r[column] != ""]
+        steps = np.array([step for step, _ in pairs], dtype=np.int64)
+        values = np.array([value for _, value in pairs], dtype=np.float32).astype(float)
+        curves[tag] = (steps, values)
     return curves
 
 
@@ -543,7 +782,7 @@ def plot_curves(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    per_run = [(run, read_curves(run.run_dir)) for run in runs]
+    per_run = [(run, run.curves) for run in runs]
     per_run = [(run, curves) for run, curves in per_run if curves]
     if not per_run:
         return False
@@ -577,9 +816,7 @@ def plot_curves(
 def _figure_title(sweep: Sweep, row: Row) -> str:
     manifest = sweep.manifest
     head = f"{manifest.get('title', sweep.name)}\n{row.name} ({len(row.finished)} finished runs)"
-    if manifest.get("thesis_budget"):
-        return f"{head}, thesis budget"
-    return f"{head}, {manifest.get('budget', '?').upper()} BUDGET: not the thesis budget"
+    return f"{head}\n{row_budget_label(manifest, row)}"
 
 
 def _optimum(runs: list[RunRecord]) -> float | None:
@@ -616,23 +853,88 @@ def write_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> li
     table_csv = out / f"{sweep.name}.csv"
     write_csv(table_csv, CSV_COLUMNS, csv_rows(sweep, rows))
     runs_csv = out / f"{sweep.name}-runs.csv"
-    write_csv(runs_csv, RUN_COLUMNS, run_rows(sweep))
+    write_csv(runs_csv, RUN_COLUMNS, run_rows(sweep, rows))
     return [markdown, table_csv, runs_csv, *written]
+
+
+def export_results(sweep_dir: str | Path, export_dir: str | Path) -> list[Path]:
+    """Copy what the report needs of a sweep into a small folder to commit.
+
+    ``export_dir`` gets the manifest (without each run's :data:`UNEXPORTED_RUN_KEYS`, with
+    ``exported_from``), the sweep's copy of the experiment file and per run folder its
+    ``results.json``, ``config.json`` and evaluation curve as :data:`CURVE_FILE`: no models,
+    checkpoints or TensorBoard events. Files of a run that the sweep no longer has are removed,
+    and exporting the same runs again writes the same bytes. ``sb3-sigma report export_dir``
+    regenerates the sweep's tables from it alone.
+
+    :param sweep_dir: the sweep folder (or an earlier export).
+    :param export_dir: the folder, e.g. ``experiments/results/table9.1``.
+    :return: the files written.
+    :raises ReportError: not a sweep folder, or the export folder is the sweep folder.
+    """
+    sweep = load_sweep(sweep_dir)
+    out = Path(export_dir)
+    if out.resolve() == sweep.path.resolve():
+        raise ReportError(f"--export {out} is the sweep folder itself; give another folder")
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = dict(sweep.manifest, exported_from=str(sweep.path))
+    manifest["runs"] = {
+        name: {key: value for key, value in entry.items() if key not in UNEXPORTED_RUN_KEYS}
+        for name, entry in sweep.manifest["runs"].items()
+    }
+    (out / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    written = [out / MANIFEST]
+    copy = sweep.manifest.get("config_copy")
+    if copy and (sweep.path / copy).is_file():
+        shutil.copyfile(sweep.path / copy, out / copy)
+        written.append(out / copy)
+    for run in sweep.runs:
+        target = out / run.run_dir.relative_to(sweep.path)
+        folder = RunFolder(run.run_dir)
+        for source, name in ((folder.results, "results.json"), (folder.config, "config.json")):
+            if source.is_file():
+                target.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(source, target / name)
+                written.append(target / name)
+            else:
+                (target / name).unlink(missing_ok=True)
+        if run.curves:
+            target.mkdir(parents=True, exist_ok=True)
+            write_curve_csv(target / CURVE_FILE, run.curves)
+            written.append(target / CURVE_FILE)
+        else:
+            (target / CURVE_FILE).unlink(missing_ok=True)
+    return written
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``sb3-sigma report`` arguments."""
-    parser.add_argument("sweep_dir", metavar="SWEEP_DIR", help="the --out folder of a sweep")
     parser.add_argument(
-        "--out", default=None, metavar="DIR", help="where to write (default: SWEEP_DIR/report)"
+        "sweep_dir", metavar="SWEEP_DIR", help="the --out folder of a sweep, or an --export folder"
     )
+    parser.add_argument(
+        "--out", default=None, metavar="DIR",
+        help="where to write the report (default: SWEEP_DIR/report, with --export EXPORT/report)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--export", default=None, metavar="EXPORT",
+        help="first copy the sweep's results into EXPORT to commit (e.g. "
+        "experiments/results/table9.1): the manifest, the experiment file, per run results.json, "
+        "config.json and its evaluation curve as eval.csv.gz (no models, checkpoints or "
+        "TensorBoard events), then write the report from EXPORT alone; 'sb3-sigma report "
+        "EXPORT' regenerates the same tables",
+    )  # fmt: skip
 
 
 def main(args: argparse.Namespace) -> int:
-    """``sb3-sigma report``: print the table and the files written."""
-    files = write_report(args.sweep_dir, args.out)
+    """``sb3-sigma report``: export (``--export``), print the table and the files written."""
+    exported = export_results(args.sweep_dir, args.export) if args.export else []
+    files = write_report(args.export or args.sweep_dir, args.out)
     print(files[0].read_text().split("\n## ")[0].rstrip())
     print()
+    if exported:
+        size = sum(path.stat().st_size for path in exported)
+        print(f"exported {len(exported)} files ({size / 1e6:.2f} MB) into {args.export}")
     for path in files:
         print(f"wrote {path}")
     return 0
