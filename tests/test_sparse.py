@@ -277,3 +277,21 @@ def test_reading_or_checkpointing_the_state_never_changes_a_run(run):
                         strict=True):  # fmt: skip
             assert th.equal(a, b)
         assert_close_states(alone, other, rtol=0)
+
+
+def test_planning_on_the_sparse_path_multiplies_only_the_non_zero_context(run):
+    """The Q-values of every history from the non-zero context columns equal the dense
+    product's to float rounding (each seed its own context, some all zero)."""
+    source, layouts = run
+    layout = layouts[1][2]
+    _, tail = chain(source, layouts, "on", seeds=(1, 2, 3), hidden=100)
+    rng = np.random.default_rng(4)
+    context = np.zeros((3, layout.context_size), dtype=np.float32)
+    for k, count in enumerate((32, 150, 0)):
+        context[k, rng.choice(layout.context_size, count, replace=False)] = rng.random(count)
+    histories, context = th.from_numpy(layout.history_table), th.from_numpy(context)
+    network = tail.q_net
+    sparse = network.history_q_values(histories, context, sparse_context=True)
+    dense = network.history_q_values(histories, context, sparse_context=False)
+    th.testing.assert_close(sparse, dense, rtol=1e-5, atol=1e-6)
+    assert tail.uses_sparse_inputs  # so the learner plans this way

@@ -281,7 +281,7 @@ class NextStepDQN(DQN):
 
         The first linear layer is split into its history columns and its context columns, so the
         context (sigma_t and earlier rules, identical for every history) is multiplied once per
-        seed instead of once per history.
+        seed instead of once per history; on the sparse path only its non-zero columns.
 
         :param history_features: ``[n_histories, d_history]`` one-hot AOH rows (all seeds).
         :param context: ``[K, d_context]``, one context per seed; or ``[d_context]``, one
@@ -289,10 +289,10 @@ class NextStepDQN(DQN):
         :return: ``[K, n_histories, n_actions]``; ``[n_histories, n_actions]`` for a 1-D
             context when K = 1 (a lone learner).
         """
-        network = self.q_net
+        network, sparse = self.q_net, self.uses_sparse_inputs
         if context.dim() == 2:
-            return network.history_q_values(history_features, context)
-        q = network.history_q_values(history_features, context.expand(network.n_seeds, -1))
+            return network.history_q_values(history_features, context, sparse)
+        q = network.history_q_values(history_features, context.expand(network.n_seeds, -1), sparse)
         return q[0] if network.n_seeds == 1 else q
 
     def sync_target(self) -> None:

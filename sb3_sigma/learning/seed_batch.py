@@ -177,19 +177,27 @@ class SeedBatchedQNetwork(BasePolicy):
         hidden = th.baddbmm(self.layers[0].bias.unsqueeze(2), weight, values)
         return self.column_forward(hidden, 1).transpose(1, 2)
 
-    def history_q_values(self, history_features: th.Tensor, context: th.Tensor) -> th.Tensor:
+    def history_q_values(
+        self, history_features: th.Tensor, context: th.Tensor, sparse_context: bool = False
+    ) -> th.Tensor:
         """Q-values of every history for every seed, the first layer split into its history
         columns and its context columns, so each seed's context is multiplied once, not once per
         history (thesis Alg. 2).
 
         :param history_features: ``[n_histories, d_history]``, shared by all seeds.
         :param context: ``[K, d_context]``, one context per seed.
+        :param sparse_context: multiply only each seed's non-zero context columns (sigma under
+            deterministic rules: 32 of 2,592 on Dec-Tiger at t=2), gathered by
+            :meth:`first_columns`; the same Q-values to float rounding.
         :return: ``[K, n_histories, A]``.
         """
         first = self.layers[0]
         d = history_features.shape[1]
         weight, shared = first.weight, first.bias.unsqueeze(2)
-        if weight.shape[2] > d:  # a context to add (i-DQN has none)
+        if weight.shape[2] > d and sparse_context:
+            columns, values = _nonzero_columns(context)
+            shared = th.baddbmm(shared, self.first_columns(columns + d), values.unsqueeze(2))
+        elif weight.shape[2] > d:  # a context to add (i-DQN has none)
             shared = th.baddbmm(shared, weight[:, :, d:], context.unsqueeze(2))
         histories = history_features.T.expand(weight.shape[0], -1, -1)
         hidden = th.baddbmm(shared, weight[:, :, :d], histories)  # [K, out, n_histories]
@@ -277,6 +285,15 @@ class SeedBatchedDQNPolicy(DQNPolicy):
 
 
 _NETWORKS = ("q_net", "q_net_target")
+
+
+def _nonzero_columns(rows: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    """Each row's non-zero columns, ascending, padded to the longest with zero columns:
+    ``(columns int64 [K, M], values [K, M])`` of ``rows [K, n]``."""
+    zero = rows == 0
+    width = max(int((~zero).sum(dim=1).max()), 1)
+    columns = th.argsort(zero.to(th.int8), dim=1, stable=True)[:, :width]
+    return columns, rows.gather(1, columns)
 
 
 def seed_optimizer_state(state: dict[str, Any], k: int) -> dict[str, Any]:
