@@ -51,7 +51,6 @@ def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
             if any(a == "--seed" or a.startswith("--seed=") for a in argv):
                 raise ConfigError("--seed and --seeds cannot go together; give one of them")
             seeds = run_config.parse_seeds(args.seeds)
-            config.seed = seeds[0]
         n_seeds = 1 if seeds is None else len(seeds)
         problem = load_problem(config.problem, config.discount)
         check_run_size(problem, config, n_seeds=n_seeds)
