@@ -21,6 +21,7 @@ from .console import ArgumentParser, run_program
 from .core.problems import load_problem
 from .errors import ConfigError
 from .learning import config as run_config
+from .learning import presets
 from .learning.footprint import check_run_size
 
 PROG = "train.py"
@@ -35,6 +36,11 @@ def build_parser(prog: str = PROG) -> ArgumentParser:
         "0,3,7 or both (instead of --seed)",
     )  # fmt: skip
     parser.add_argument(
+        "--preset", metavar="NAME", default=None,
+        help="start from a preset's settings (flags given override them): "
+        f"{', '.join(presets.available())}, or a .toml file (sb3-sigma tune writes them)",
+    )  # fmt: skip
+    parser.add_argument(
         "--resume", metavar="RUN_DIR", default=None,
         help="continue RUN_DIR (a run folder, or the batch folder of --seeds) from its checkpoint",
     )  # fmt: skip
@@ -43,7 +49,11 @@ def build_parser(prog: str = PROG) -> ArgumentParser:
 
 def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser(prog).parse_args(argv)
+    parser = build_parser(prog)
+    args = parser.parse_args(argv)
+    if args.preset is not None:
+        parser.set_defaults(**presets.load_preset(args.preset).settings)
+        args = parser.parse_args(argv)
     seeds = None
     if args.resume is None:  # refuse what cannot run before torch is even imported
         config = run_config.from_namespace(args)

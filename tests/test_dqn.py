@@ -32,8 +32,9 @@ def dense_inputs(memory, layout, slots):
     return layout.encode(memory.histories[0, slots, layout.agent, t], sigmas, rules)
 
 
-def _expected_loss(trainer, i, t):
-    """The squared TD error of Eq. 4.2.1, computed by hand on the learner's next minibatch."""
+def _expected_loss(trainer, i, t, double_dqn=False):
+    """The squared TD error of Eq. 4.2.1, computed by hand on the learner's next minibatch (with
+    ``double_dqn``: the successor's online network picks the next action)."""
     learner = trainer.learners[i][t]
     buffer = learner.replay_buffer
     rng = copy.deepcopy(buffer.rngs[0])  # the one seed's sampler
@@ -43,10 +44,14 @@ def _expected_loss(trainer, i, t):
     r = th.from_numpy(memory.rewards[0, slots, t]).double()
     if t + 1 < trainer.config.horizon:
         x1 = dense_inputs(memory, trainer.layouts[i][t + 1], slots)
+        successor = trainer.learners[i][t + 1]
         with th.no_grad():
-            target = (
-                r + trainer.learners[i][t + 1].q_net_target(th.from_numpy(x1)).max(1)[0].double()
-            )
+            next_q = successor.q_net_target(th.from_numpy(x1))
+            if double_dqn:
+                picks = successor.q_net(th.from_numpy(x1)).argmax(1, keepdim=True)
+                target = r + next_q.gather(1, picks)[:, 0].double()
+            else:
+                target = r + next_q.max(1)[0].double()
     else:
         target = r
     actions = th.from_numpy(memory.actions[0, slots, i, t])
@@ -108,6 +113,38 @@ def test_save_is_a_standard_sb3_zip_and_load_relinks(trainer, tmp_path):
             model.q_net_target.parameters(), original.q_net_target.parameters(), strict=True
         ):
             th.testing.assert_close(a, b)
+
+
+def test_double_dqn_target_takes_the_action_of_the_successors_online_network(trainer):
+    learner, successor = trainer.learners[1][1], trainer.learners[1][2]
+    with th.no_grad():  # online and target networks apart, so that the two targets differ
+        for p in successor.q_net.parameters():
+            p.add_(th.randn_like(p))
+    assert _expected_loss(trainer, 1, 1, True) != pytest.approx(_expected_loss(trainer, 1, 1))
+    expected = _expected_loss(trainer, 1, 1, double_dqn=True)
+    learner.double_dqn = True
+    learner.train(gradient_steps=1, batch_size=trainer.config.batch_size)
+    learner.double_dqn = False
+    successor.sync_target()
+    assert learner.last_loss == pytest.approx(expected, rel=1e-5)
+
+
+def test_soft_target_update_moves_the_target_tau_of_the_way(trainer):
+    learner = trainer.learners[0][1]
+    with th.no_grad():
+        for p in learner.q_net.parameters():
+            p.add_(1.0)
+    online = [p.detach().clone() for p in learner.q_net.parameters()]
+    old = [p.detach().clone() for p in learner.q_net_target.parameters()]
+    learner.tau = 0.25
+    learner.sync_target()
+    learner.tau = 1.0
+    for p, before, source in zip(learner.q_net_target.parameters(), old, online, strict=True):
+        th.testing.assert_close(p, 0.75 * before + 0.25 * source)
+        assert not th.equal(p, source)
+    learner.sync_target()
+    for p, source in zip(learner.q_net_target.parameters(), online, strict=True):
+        assert th.equal(p, source)
 
 
 def test_huber_loss_option(trainer):

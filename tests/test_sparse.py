@@ -66,15 +66,18 @@ class Spaces(gym.Env):
         self.action_space = spaces.Discrete(3)
 
 
-def chain(memory, layouts, mode, seeds=(1, 2, 3), hidden=16, i=1, t=1, sampling=(7, 8, 9)):
+def chain(
+    memory, layouts, mode, seeds=(1, 2, 3), hidden=16, i=1, t=1, sampling=(7, 8, 9),
+    optimizer=th.optim.RMSprop, double_dqn=False,
+):  # fmt: skip
     """Learner (i, t) on ``memory`` and its successor (i, t+1), with ``sparse_inputs=mode``."""
 
     def learner(t, seeds):
         return NextStepDQN(
             "MlpPolicy", Spaces(layouts[i][t].input_size), seeds=seeds, sparse_inputs=mode,
             learning_rate=1e-3, gamma=1.0, max_grad_norm=1.0, batch_size=BATCH, device="cpu",
-            policy_kwargs={"net_arch": [hidden] if hidden else [],
-                           "optimizer_class": th.optim.RMSprop},
+            double_dqn=double_dqn,
+            policy_kwargs={"net_arch": [hidden] if hidden else [], "optimizer_class": optimizer},
             replay_buffer_kwargs={
                 "memory": memory, "layout": layouts[i][t],
                 "next_layout": layouts[i][t + 1] if t + 1 < len(layouts[i]) else None,
@@ -100,8 +103,9 @@ def assert_close_states(a: NextStepDQN, b: NextStepDQN, rtol=RTOL) -> None:
     assert sa["param_groups"] == sb["param_groups"]
     for index, entry in sa["state"].items():
         assert float(entry["step"]) == float(sb["state"][index]["step"])
-        v, w = entry["square_avg"], sb["state"][index]["square_avg"]
-        th.testing.assert_close(v, w, rtol=rtol, atol=rtol * float(v.abs().max()))
+        for name, v in entry.items():  # RMSprop's square_avg, Adam's exp_avg and exp_avg_sq
+            w = sb["state"][index][name]
+            th.testing.assert_close(v, w, rtol=rtol, atol=rtol * float(v.abs().max()))
 
 
 def test_sparse_inputs_are_the_dense_inputs(memory, run):
@@ -129,6 +133,23 @@ def test_sparse_training_gives_the_dense_numbers(memory, run, hidden):
     assert isinstance(sparse[0].policy.optimizer, LazyRMSprop)
     train(*dense, 100)
     train(*sparse, 100)
+    for a, b in zip(dense, sparse, strict=True):
+        assert_close_states(a, b)
+        np.testing.assert_allclose(a.last_losses, b.last_losses, rtol=RTOL)
+
+
+def test_sparse_with_adam_and_double_dqn_gives_the_dense_numbers(memory, run):
+    """--optimizer adam --double-dqn on the sparse path: the first weight's gradient is made
+    dense for Adam (which moves untouched columns too), and the double-DQN target takes the
+    successor's online pass on sparse inputs."""
+    _, layouts = run
+    dense, sparse = (
+        chain(memory, layouts, mode, optimizer=th.optim.Adam, double_dqn=True)
+        for mode in ("off", "on")
+    )
+    assert type(sparse[0].policy.optimizer) is th.optim.Adam
+    train(*dense, 40)
+    train(*sparse, 40)
     for a, b in zip(dense, sparse, strict=True):
         assert_close_states(a, b)
         np.testing.assert_allclose(a.last_losses, b.last_losses, rtol=RTOL)

@@ -236,3 +236,54 @@ def test_planning_k_seeds_at_once_is_planning_each_alone(learner, exploration, s
                     np.testing.assert_array_equal(
                         getattr(together, rows)[t][k], getattr(alone, rows)[t][0]
                     )
+
+
+def test_epsilon_schedule_is_sb3s_linear_schedule():
+    from stable_baselines3.common.utils import LinearSchedule
+
+    config = small(iterations=100, exploration_initial_eps=1.0, epsilon=0.1,
+                   exploration_fraction=0.5)  # fmt: skip
+    schedule = LinearSchedule(1.0, 0.1, 0.5)
+    assert [config.epsilon_at(i) for i in range(100)] == [
+        schedule(1.0 - i / 100) for i in range(100)
+    ]
+    assert (config.epsilon_at(0), config.epsilon_at(25), config.epsilon_at(60)) == (1.0, 0.55, 0.1)
+    assert {small(epsilon=0.2).epsilon_at(i) for i in range(40)} == {0.2}  # the thesis: constant
+
+
+def test_epsilon_schedule_gradient_steps_and_adam_reach_the_learners(tmp_path):
+    config = small(exploration_initial_eps=0.9, exploration_fraction=0.5, gradient_steps=3,
+                   optimizer="adam")  # fmt: skip
+    trainer = Trainer(config, tmp_path)
+    seen = []
+    for _ in range(30):
+        trainer.run_iteration()
+        seen.append(trainer.exploration.epsilon)
+    assert seen == [config.epsilon_at(i) for i in range(30)] and seen[0] == 0.9
+    assert seen[-1] == config.epsilon  # 30 iterations of 40 are past the fraction 0.5
+    trained = 30 - config.learning_starts + 1  # the memory holds 20 episodes at iteration 20
+    learner = trainer.learners[1][2]
+    assert learner._n_updates == 3 * trained
+    assert type(learner.policy.optimizer) is th.optim.Adam
+
+
+def test_new_options_resume_bit_for_bit(tmp_path):
+    """A run with every option of the tuner, checkpointed halfway and restored into a new
+    trainer, ends with the networks of the run that never stopped."""
+    options = dict(optimizer="adam", tau=0.3, target_update_interval=4, gradient_steps=2,
+                   double_dqn=True, exploration_initial_eps=1.0, loss="huber")  # fmt: skip
+    whole = Trainer(small(**options), tmp_path / "whole")
+    for _ in range(40):
+        whole.run_iteration()
+    half = Trainer(small(**options), tmp_path / "half")
+    for _ in range(25):
+        half.run_iteration()
+    state = half.state_dict()
+    resumed = Trainer(small(**options), tmp_path / "resumed")
+    resumed.load_state_dict(state)
+    for _ in range(15):
+        resumed.run_iteration()
+    for chain_a, chain_b in zip(whole.learners, resumed.learners, strict=True):
+        for a, b in zip(chain_a, chain_b, strict=True):
+            for x, y in zip(a.policy.parameters(), b.policy.parameters(), strict=True):
+                assert th.equal(x, y)

@@ -31,6 +31,8 @@ NETS = ("small", "large")
 STATISTICS = ("aoh", "oh")
 #: Loss name -> the ``torch.nn.functional`` function that computes it.
 LOSSES = {"mse": "mse_loss", "huber": "smooth_l1_loss"}
+#: Optimizer name -> the ``torch.optim`` class of every network.
+OPTIMIZERS = {"rmsprop": "RMSprop", "adam": "Adam"}
 
 #: Strategies whose decision rules are deterministic (the only ones the OH statistic allows).
 DETERMINISTIC_EXPLORATIONS = ("individual-rules", "joint-rules", "sequenced")
@@ -120,11 +122,35 @@ class RunConfig:
                                     "episodes", "int", minimum=1, budget=True)  # fmt: skip
     target_update_interval: int = _setting(10_000, "iterations between target copies", "int",
                                            minimum=1, budget=True)  # fmt: skip
-    epsilon: float = _setting(0.1, "exploration probability (constant)", "float", minimum=0.0,
-                              maximum=1.0, budget=True)  # fmt: skip
+    epsilon: float = _setting(
+        0.1, "exploration probability (SB3's exploration_final_eps; constant unless "
+        "--exploration-initial-eps is set)", "float", minimum=0.0, maximum=1.0,
+        aliases=("--exploration-final-eps",), budget=True,
+    )  # fmt: skip
+    exploration_initial_eps: float | None = _setting(
+        None, "epsilon at iteration 0, falling linearly to --epsilon over "
+        "--exploration-fraction of the iterations (SB3's; default: a constant --epsilon)",
+        "float", minimum=0.0, maximum=1.0, optional=True, budget=True,
+    )  # fmt: skip
+    exploration_fraction: float = _setting(
+        0.1, "fraction of --iterations over which epsilon falls from --exploration-initial-eps "
+        "to --epsilon (SB3's)", "float", above=0.0, maximum=1.0, budget=True,
+    )  # fmt: skip
     gamma: float = _setting(1.0, "discount of the TD target", "float", minimum=0.0, maximum=1.0,
                             budget=True)  # fmt: skip
     loss: str = _setting("mse", "TD loss", "str", choices=tuple(LOSSES), budget=True)
+    optimizer: str = _setting("rmsprop", "optimizer of every network (SB3's optimizer_class): "
+                              "RMSprop (the thesis) or Adam", "str", choices=tuple(OPTIMIZERS),
+                              budget=True)  # fmt: skip
+    gradient_steps: int = _setting(1, "gradient steps of every learner per iteration (SB3's)",
+                                   "int", minimum=1, budget=True)  # fmt: skip
+    tau: float = _setting(1.0, "target update coefficient (SB3's): 1 copies the online network "
+                          "every --target-update-interval iterations, less moves the target "
+                          "that fraction of the way", "float", above=0.0, maximum=1.0,
+                          budget=True)  # fmt: skip
+    double_dqn: bool = _setting(False, "double-DQN targets: the successor's online network "
+                                "picks the next action, its target network values it", "switch",
+                                budget=True)  # fmt: skip
     max_grad_norm: float | None = _setting(None, "gradient clipping norm (off by default)",
                                            "float", above=0.0, optional=True,
                                            budget=True)  # fmt: skip
@@ -204,6 +230,17 @@ class RunConfig:
         if self.net == "small":
             return 0
         return LARGE_HIDDEN[min(t, len(LARGE_HIDDEN) - 1)]
+
+    def epsilon_at(self, iteration: int) -> float:
+        """The exploration probability of iteration ``iteration`` (0-based): a constant
+        ``epsilon``, or SB3's linear schedule (``get_linear_fn``) from
+        ``exploration_initial_eps`` down to ``epsilon`` over ``exploration_fraction`` of the
+        ``iterations`` (SB3's ``LinearSchedule``, its arithmetic to the last bit)."""
+        start, fraction = self.exploration_initial_eps, self.exploration_fraction
+        progress = 1 - (1.0 - iteration / self.iterations)  # SB3's 1 - progress_remaining
+        if start is None or progress > fraction:
+            return self.epsilon
+        return start + progress * (self.epsilon - start) / fraction
 
     @property
     def uses_sigma(self) -> bool:

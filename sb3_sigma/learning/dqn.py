@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from stable_baselines3 import DQN
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.dqn.policies import DQNPolicy
 
 from .config import LOSSES
@@ -55,6 +56,9 @@ class NextStepDQN(DQN):
         unbatched module (what :meth:`export_seed` returns; K = 1).
     :param env: the (agent, t) view (gives the observation and action spaces).
     :param loss: ``"mse"`` (squared error, the thesis) or ``"huber"``.
+    :param double_dqn: double-DQN targets (van Hasselt et al. 2016): the successor's online
+        network picks the next action, its target network values it (the thesis: both the
+        target network).
     :param n_seeds: K seeds at once, ``seed, seed + 1, ..., seed + K - 1`` (``seed`` is SB3's
         ``seed`` argument; when it is ``None``, a base drawn from torch's global generator).
     :param seeds: the K seeds themselves (instead of ``n_seeds``). Default: ``[seed]``, one seed
@@ -87,6 +91,7 @@ class NextStepDQN(DQN):
         policy: str | type[DQNPolicy],
         env,
         loss: str = "mse",
+        double_dqn: bool = False,
         n_seeds: int | None = None,
         seeds: Sequence[int] | None = None,
         sparse_inputs: str = "off",
@@ -96,7 +101,7 @@ class NextStepDQN(DQN):
         kwargs.setdefault("replay_buffer_class", LearnerReplayBuffer)
         if sparse_inputs not in SPARSE_MODES:
             raise ValueError(f"sparse_inputs must be one of {SPARSE_MODES}, got {sparse_inputs!r}")
-        self.loss = loss
+        self.loss, self.double_dqn = loss, double_dqn
         self.sparse_inputs, self.lazy_rmsprop = sparse_inputs, lazy_rmsprop
         self.successor: NextStepDQN | None = None
         if seeds is None and n_seeds is not None:
@@ -226,7 +231,12 @@ class NextStepDQN(DQN):
                     target = batch.rewards
                 else:
                     next_q = self.successor.q_values(batch.next_observations, target=True)
-                    next_q = next_q.max(dim=2)[0]
+                    if self.double_dqn:
+                        online = self.successor.q_values(batch.next_observations)
+                        picks = online.argmax(dim=2, keepdim=True)
+                        next_q = next_q.gather(2, picks).squeeze(2)
+                    else:
+                        next_q = next_q.max(dim=2)[0]
                     target = batch.rewards + (1 - batch.dones) * self.gamma * next_q[..., None]
             columns = None
             if isinstance(batch.observations, SparseInputs):
@@ -296,8 +306,12 @@ class NextStepDQN(DQN):
         return q[0] if network.n_seeds == 1 else q
 
     def sync_target(self) -> None:
-        """Copy the online network into the target network (every seed)."""
-        self.q_net_target.load_state_dict(self.q_net.state_dict())
+        """Update the target network of every seed: copy the online network (``tau = 1``, the
+        thesis) or move the target a fraction ``tau`` of the way (SB3's ``polyak_update``)."""
+        if self.tau == 1.0:
+            self.q_net_target.load_state_dict(self.q_net.state_dict())
+        else:
+            polyak_update(self.q_net.parameters(), self.q_net_target.parameters(), self.tau)
 
     def state_dict(self) -> dict:
         """Everything this learner needs to continue bit for bit (its checkpoint part), for the
@@ -429,7 +443,7 @@ SPARSE_MAX_FRACTION = 0.5
 #: The SB3 settings an exported seed takes from its batch.
 _EXPORTED_SETTINGS = (
     "learning_rate", "buffer_size", "learning_starts", "batch_size", "tau", "gamma",
-    "target_update_interval", "max_grad_norm",
+    "target_update_interval", "max_grad_norm", "gradient_steps", "double_dqn",
 )  # fmt: skip
 
 

@@ -14,7 +14,8 @@ actions/observations of agent i, ``JA``/``JO`` joint actions/observations,
   (1 when the whole input would be empty) + ``|sigma_t|`` (sigma learners) + the rules of agents
   0..i-1, ``sum_{j<i} n_aoh_j(t) A_j`` (sigma-delta); with hidden size ``H = hidden_size(t)`` it
   has ``p = in H + H + H A_i + A_i`` parameters (``in A_i + A_i`` when ``H = 0``). Training holds
-  four float32 copies (SB3's online and target nets, the gradient, RMSprop's ``square_avg``) and
+  four float32 copies (SB3's online and target nets, the gradient, RMSprop's ``square_avg``; five
+  with Adam's two moments, counted, not measured) and
   RMSprop's step makes one temporary of the largest weight (measured: 4 copies steady, 5 at the
   step); loading saved models holds three (online, target, the saved optimizer state) and two
   more of the learner being loaded (measured: 3 steady, 5 while loading).
@@ -175,9 +176,10 @@ def _networks(problem, config, loaded: bool) -> int:
         total += p
         largest = max(largest, biggest)
         largest_net = max(largest_net, p)
+    state = 2 if config.optimizer == "adam" else 1  # exp_avg and exp_avg_sq, or square_avg
     if loaded:  # online + target + saved optimizer state; the zip's tensors while loading one
-        return F32 * (3 * total + 2 * largest_net)
-    return F32 * (4 * total + largest)  # online + target + gradient + square_avg; sqrt temporary
+        return F32 * ((2 + state) * total + 2 * largest_net)
+    return F32 * ((3 + state) * total + largest)  # online + target + gradient + state; temporary
 
 
 def _sigma_update(problem, t: int, statistic: str) -> int:

@@ -18,7 +18,7 @@ from ..core.inputs import InputLayout
 from ..core.problem import DecPOMDP
 from ..core.problems import load_problem
 from ..errors import RunError
-from .config import RunConfig
+from .config import OPTIMIZERS, RunConfig
 from .dqn import NextStepDQN, link_successors
 from .footprint import check_evaluation_size
 from .planning import greedy_policy
@@ -85,16 +85,19 @@ def build_learners(
                     "MlpPolicy",
                     view,
                     loss=config.loss,
+                    double_dqn=config.double_dqn,
                     sparse_inputs=config.sparse_inputs,
                     learning_rate=config.learning_rate,
                     batch_size=config.batch_size,
                     gamma=config.gamma,
+                    tau=config.tau,
+                    gradient_steps=config.gradient_steps,
                     max_grad_norm=math.inf
                     if config.max_grad_norm is None
                     else config.max_grad_norm,
                     policy_kwargs={
                         "net_arch": [hidden] if hidden > 0 else [],
-                        "optimizer_class": th.optim.RMSprop,
+                        "optimizer_class": getattr(th.optim, OPTIMIZERS[config.optimizer]),
                     },
                     replay_buffer_kwargs={
                         "memory": memory,

@@ -11,8 +11,9 @@ One iteration (SPEC section 3, thesis Alg. 4, DESIGN "the data's path"):
    :class:`~sb3_sigma.core.env.DecPOMDPEnv`.
 3. **Store.** The episode goes once into the shared
    :class:`~sb3_sigma.learning.replay.EpisodeMemory`.
-4. **Learn.** Once the memory holds ``learning_starts`` episodes every learner takes one gradient
-   step; every ``target_update_interval`` iterations all target networks are copied.
+4. **Learn.** Once the memory holds ``learning_starts`` episodes every learner takes
+   ``gradient_steps`` gradient steps (one in the thesis); every ``target_update_interval``
+   iterations all target networks are copied (or moved a fraction ``tau`` of the way).
 5. **Watch.** Every ``eval_interval`` iterations: the greedy plan's exact value, a simulated
    mean, whether it is optimal and an equilibrium, TD losses and speed, to TensorBoard.
 
@@ -33,7 +34,7 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +53,9 @@ from .footprint import check_run_size
 from .learners import build_learners, build_views, layouts_of, new_memory
 from .planning import Plan, plan_episode
 from .runs import RunFolder
+
+#: ``Trainer.train``'s ``on_evaluation``: ``(trainer, evaluations per seed)``.
+EvaluationCallback = Callable[["Trainer", list[dict | None]], None]
 
 #: What a run that diverged can change; the one line of a divergence names them.
 DIVERGENCE_FIXES = "lower --learning-rate or --reward-scale, or set --max-grad-norm or --loss huber"
@@ -211,6 +215,8 @@ class Trainer:
         """
         h, n = self.config.horizon, self.problem.n_agents
         at = self.iteration + 1
+        since = 0 if self.forcing else self.iteration - self.force_ended_at
+        self.exploration.epsilon = self.config.epsilon_at(since)
         plan = plan_episode(
             self.problem, self.layouts, self.learners, self.exploration, self.rngs, strict=False
         )
@@ -223,7 +229,7 @@ class Trainer:
             for i in range(n):
                 for t in range(h):
                     learner = self.learners[i][t]
-                    learner.train(gradient_steps=1, batch_size=self.config.batch_size)
+                    learner.train(self.config.gradient_steps, self.config.batch_size)
                     losses = learner.last_losses
                     finite = np.isfinite(losses)
                     if not finite.all():
@@ -320,9 +326,14 @@ class Trainer:
             self.memory.clear()
 
     # ---------------------------------------------------------------------------------- the loop
-    def train(self) -> list[dict]:
+    def train(self, on_evaluation: EvaluationCallback | None = None) -> list[dict]:
         """Run to the end of the budget, writing TensorBoard events, checkpoints, models and
         ``results.json``; returns every seed's results.
+
+        :param on_evaluation: called after every periodic evaluation with the trainer and each
+            seed's evaluation (``None`` for a seed that diverged); an exception it raises ends
+            training there and propagates (``sb3-sigma tune`` prunes trials this way), leaving
+            the TensorBoard events written so far and no ``results.json``.
 
         :raises DivergedError: training diverged (a lone run, or any seed of a batch once the
             others have finished); the seed's ``results.json`` then has status ``"diverged"``
@@ -354,7 +365,9 @@ class Trainer:
                     now = time.time()
                     speed = (self.iteration - tick_iteration) / max(now - tick, 1e-9)
                     tick, tick_iteration = now, self.iteration
-                    self._log_evaluation(writers, bar, speed)
+                    evaluations = self._log_evaluation(writers, bar, speed)
+                    if on_evaluation is not None:
+                        on_evaluation(self, evaluations)
                 if c.checkpoint_interval and self.iteration % c.checkpoint_interval == 0:
                     self.folder.save_checkpoint(self.state_dict())
         except DivergedError:
@@ -397,7 +410,7 @@ class Trainer:
             return self.config.iterations + self.config.force_max_iterations
         return self.force_ended_at + self.config.iterations
 
-    def _log_evaluation(self, writers: dict, bar, speed: float) -> None:
+    def _log_evaluation(self, writers: dict, bar, speed: float) -> list[dict | None]:
         evaluations = self.evaluate(self.config.eval_episodes)
         step = self.iteration
         means = self.loss_sums / max(self.loss_counts, 1)
@@ -420,6 +433,7 @@ class Trainer:
         for k in self.active:
             self.history[k].append({"iteration": step, **evaluations[k]})
         bar.set_postfix(progress_fields([evaluations[k] for k in self.active], self.n_seeds))
+        return evaluations
 
     def finish(self) -> list[dict]:
         """Save every running seed's models and final evaluation as its ``results.json`` (a

@@ -1,0 +1,74 @@
+"""Presets: the shipped files, ``train.py --preset``, flags over presets, and bad presets."""
+
+import json
+
+import pytest
+from test_scripts import TINY, assert_one_line_error, run
+
+from sb3_sigma.errors import ConfigError
+from sb3_sigma.learning.config import BUDGET_KEYS, DEFAULTS, RunConfig
+from sb3_sigma.learning.presets import Preset, available, load_preset, write_preset
+
+
+def test_the_thesis_preset_is_the_defaults():
+    preset = load_preset("thesis")
+    expected = {key: getattr(DEFAULTS, key) for key in BUDGET_KEYS}
+    assert preset.settings == {k: v for k, v in expected.items() if v is not None}
+    assert RunConfig(**preset.settings) == DEFAULTS
+
+
+@pytest.mark.parametrize("name", available())
+def test_every_shipped_preset_is_valid_and_says_how_it_was_found(name):
+    preset = load_preset(name)
+    RunConfig(**preset.settings).validate()
+    assert preset.name == name and preset.description
+    assert preset.found.get("date")
+    if name != "thesis":  # the tuned ones record their study
+        assert {"command", "trials", "seeds"} <= set(preset.found)
+
+
+def test_write_preset_reads_back(tmp_path):
+    settings = {"learning_rate": 0.003, "hidden_sizes": [0, 16, 16], "double_dqn": True,
+                "loss": "huber", "exploration_initial_eps": 1.0, "batch_size": 32}  # fmt: skip
+    found = {"command": 'sb3-sigma tune --set "x=1"', "trials": 3, "date": "2026-12-14"}
+    write_preset(tmp_path / "mine.toml", Preset("mine", "a test", settings, found))
+    preset = load_preset(str(tmp_path / "mine.toml"))
+    assert (preset.name, preset.description, preset.found) == ("mine", "a test", found)
+    assert preset.settings == settings
+
+
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ("[settings]\nlearning_rat = 0.1\n", "unknown setting 'learning_rat'"),
+        ("[settings]\nseed = 3\n", "cannot set --seed"),
+        ("[settings]\nlearning_rate = -1.0\n", "--learning-rate must be greater than 0"),
+        ("[settings\n", "is not a TOML preset file"),
+    ],
+)
+def test_bad_preset_files_are_refused_naming_the_file(tmp_path, text, fragment):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match="bad.toml") as error:
+        load_preset(str(path))
+    assert fragment in str(error.value) and "\n" not in str(error.value)
+
+
+def test_flags_given_override_the_preset(tmp_path):
+    settings = {"learning_rate": 0.003, "batch_size": 16, "double_dqn": True, "tau": 0.5,
+                "learner": "sigma", "exploration": "individual-actions"}  # fmt: skip
+    write_preset(tmp_path / "p.toml", Preset("p", "test", settings, {"date": "2026-12-14"}))
+    run("train.py", *TINY, "--preset", tmp_path / "p.toml", "--learning-rate", "0.02",
+        "--name", "over", cwd=tmp_path)  # fmt: skip
+    config = json.loads((tmp_path / "runs" / "over" / "config.json").read_text())
+    assert config["learning_rate"] == 0.02  # the flag
+    assert (config["batch_size"], config["double_dqn"], config["tau"]) == (16, True, 0.5)
+    assert (config["learner"], config["exploration"]) == ("sigma", "individual-actions")
+    assert config["iterations"] == 300  # TINY's flag over the default
+    assert "--preset" in (tmp_path / "runs" / "over" / "command.txt").read_text()
+
+
+def test_an_unknown_preset_is_one_line_naming_the_presets(tmp_path):
+    result = run("train.py", "--preset", "fastest", cwd=tmp_path, check=False)
+    assert_one_line_error(result, "'fastest' is not a preset", "thesis")
+    assert not (tmp_path / "runs").exists()
