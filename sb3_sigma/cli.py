@@ -1,4 +1,4 @@
-"""The ``sb3-sigma`` command line: ``info``, ``solve``, ``sweep`` and ``report``.
+"""The ``sb3-sigma`` command line: ``info``, ``solve``, ``sweep``, ``report`` and ``tune``.
 
 Every subcommand is one :class:`Command` in :data:`COMMANDS`: a name, a one-line help, a function
 adding its arguments to an ``argparse`` parser and a function running it on the parsed namespace.
@@ -221,6 +221,21 @@ def run_report(args: argparse.Namespace) -> int:
     return main(args)
 
 
+# --- tune ----------------------------------------------------------------------------------------
+
+
+def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
+    from .experiments.tune import add_arguments
+
+    add_arguments(parser)
+
+
+def run_tune(args: argparse.Namespace) -> int:
+    from .experiments.tune import main
+
+    return main(args)
+
+
 # --- the parser --------------------------------------------------------------------------------
 
 
@@ -253,6 +268,13 @@ COMMANDS: list[Command] = [
         "(--export: copy its results into a folder to commit)",
         add_report_arguments,
         run_report,
+    ),
+    Command(
+        "tune",
+        "search train.py's settings with Optuna (seed-batched trials, pruning, resumable) and "
+        "write the best as a preset",
+        add_tune_arguments,
+        run_tune,
     ),
 ]
 

@@ -208,6 +208,19 @@ def test_lazy_rmsprop_is_torch_rmsprop_with_untouched_columns():
     fresh.load_state_dict(lazy_state)  # a standard torch RMSprop state
 
 
+def test_a_lazy_rmsprop_that_never_stepped_reads_and_saves_as_torchs(run, tmp_path):
+    """A run whose memory never reached --learning-starts saves its models (it used to fail
+    with KeyError 'step': reading the clock added an empty state)."""
+    memory, layouts = run
+    head, _ = chain(memory, layouts, "on")
+    optimizer = head.policy.optimizer
+    assert isinstance(optimizer, LazyRMSprop)
+    optimizer.flush()
+    assert optimizer.state_dict()["state"] == {}
+    head.save(tmp_path / "never.zip")
+    assert NextStepDQN.load(tmp_path / "never.zip").n_seeds == 3
+
+
 def test_lazy_rmsprop_refuses_what_it_cannot_do_exactly():
     weight = column_major_(th.nn.Parameter(th.zeros(2, 3, 4)))
     assert is_column_major(weight)

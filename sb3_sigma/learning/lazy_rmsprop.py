@@ -113,8 +113,8 @@ class LazyRMSprop(th.optim.RMSprop):
         return state
 
     def _clock(self, parameter: th.Tensor) -> int:
-        state = self.state[parameter]
-        return int(state["step"]) if len(state) else 0
+        state = self.state.get(parameter)  # not self.state[...]: that would add an empty state
+        return int(state["step"]) if state else 0
 
     def _column_step(
         self,
@@ -150,8 +150,8 @@ class LazyRMSprop(th.optim.RMSprop):
 
     def _flush(self, parameter: th.Tensor) -> None:
         """Apply every missed decay of ``parameter`` (its state is then torch RMSprop's)."""
-        state = self.state[parameter]
-        if len(state) == 0:
+        state = self.state.get(parameter)
+        if not state:
             return
         last, clock = self._lazy[parameter], int(state["step"])
         lag = clock - last
@@ -174,7 +174,7 @@ class LazyRMSprop(th.optim.RMSprop):
         packed = super().state_dict()
         order = [parameter for group in self.param_groups for parameter in group["params"]]
         for index, parameter in enumerate(order):
-            if parameter in self._lazy and index in packed["state"]:
+            if parameter in self._lazy and packed["state"].get(index):  # stepped at least once
                 entry = dict(packed["state"][index])
                 entry["square_avg"] = self._flushed(parameter)
                 packed["state"][index] = entry

@@ -1,0 +1,252 @@
+"""``sb3-sigma tune``: the objective's numbers, and tiny real studies through real subprocesses
+(interrupt and resume, the preset it writes, pruning, one-line errors)."""
+
+import json
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from sb3_sigma.cli import build_parser
+from sb3_sigma.experiments.tune import (
+    SEARCH_SPACE,
+    effective_settings,
+    open_study,
+    prepare,
+    score_trial,
+    search_space,
+)
+from sb3_sigma.learning.presets import load_preset
+
+ROOT = Path(__file__).resolve().parents[1]
+#: A tiny study: 2 seeds x 300 iterations per trial, 3 evaluations (some trials start learning
+#: after their 300 iterations: their networks are saved untrained).
+TINY = [
+    "--learner", "sigma-delta", "--seeds-per-trial", "2", "--iterations", "300",
+    "--evaluations", "3", "--set", "eval_episodes=10", "--set", "final_eval_episodes=50",
+]  # fmt: skip
+NOT_IN_PRESET = ("problem", "horizon", "discount", "seed", "log_dir", "name", "progress",
+                 "torch_threads")  # fmt: skip
+
+
+def tune_command(*args) -> list[str]:
+    return [sys.executable, "-m", "sb3_sigma.cli", "tune", *map(str, args)]
+
+
+def run_tune(*args, cwd: Path, timeout: int = 240) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        tune_command(*args), cwd=cwd, capture_output=True, text=True, timeout=timeout
+    )
+
+
+def load(out: Path) -> optuna.Study:
+    return optuna.load_study(study_name=out.name, storage=f"sqlite:///{out / 'study.db'}")
+
+
+def assert_one_line_error(result: subprocess.CompletedProcess, *fragments: str) -> None:
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    for fragment in fragments:
+        assert fragment in lines[0]
+
+
+# --- the objective --------------------------------------------------------------------------
+
+
+def ev(optimal: bool, value: float) -> dict:
+    return {"optimal": optimal, "exact_value": value, "mean_reward": value}
+
+
+def test_objective_exact_numbers_with_a_diverged_seed():
+    # optimum 5, lowest -5: closeness (V + 5) / 10. Seed 0 optimal from 200 on (stable: at the
+    # last 3 evaluations and the end), seed 1 first optimal at 100 but not at 200 (not stable),
+    # seed 2 diverged after iteration 100.
+    history = [
+        (100, [ev(False, 0.0), ev(True, 5.0), ev(False, -10.0)]),
+        (200, [ev(True, 5.0), ev(False, 1.0), None]),
+        (300, [ev(True, 5.0), ev(True, 5.0), None]),
+        (400, [ev(True, 5.0), ev(True, 5.0), None]),
+    ]
+    end = [ev(True, 5.0), ev(True, 5.0), None]
+    score = score_trial(history, end, iterations=400, optimum=5.0, lowest=-5.0)
+    assert score.optimal == 2 and score.n_seeds == 3
+    assert score.final == pytest.approx(2 / 3)
+    assert score.stable == pytest.approx(1 / 3)
+    assert score.speed == pytest.approx(((1 - 200 / 400) + (1 - 100 / 400) + 0) / 3)
+    assert score.closeness == pytest.approx(2 / 3)
+    assert score.first_optimal == (200, 100, None)
+    assert score.value == pytest.approx(2 / 3 + 17 / 216)  # 2/3 + (1/3 + 5/12 + 2/3) / 18
+
+    # an intermediate value: the evaluation at 100 stands for the end; -10 clips to closeness 0
+    early = score_trial(history[:1], history[0][1], iterations=400, optimum=5.0, lowest=-5.0)
+    assert early.final == pytest.approx(1 / 3) and early.stable == pytest.approx(1 / 3)
+    assert early.speed == pytest.approx(0.25) and early.closeness == pytest.approx(0.5)
+    assert early.value == pytest.approx(1 / 3 + 13 / 216)  # 1/3 + (1/3 + 1/4 + 1/2) / 18
+
+
+def test_one_more_optimal_seed_beats_every_tie_break():
+    K, optimum, lowest = 4, 5.0, -5.0
+    # best tie-breaks without an optimal seed at the end: every seed optimal from the first
+    # evaluation on, then a hair below the optimum at the end
+    near = [ev(True, optimum)] * K
+    history = [(1, near), (2, near), (3, near)]
+    without = score_trial(history, [ev(False, optimum - 1e-9)] * K, 300, optimum, lowest)
+    assert without.optimal == 0 and without.speed == pytest.approx(1 - 1 / 300)
+    assert without.value == pytest.approx((0 + (1 - 1 / 300) + 1) / (6 * K))
+    # worst tie-breaks with one optimal seed: never optimal before the end, the others at the
+    # lowest value (and one diverged)
+    worst = [ev(False, lowest)] * (K - 1) + [None]
+    with_one = score_trial(
+        [(100, worst), (200, worst), (300, worst)],
+        [ev(True, optimum), ev(False, lowest), ev(False, lowest), None], 300, optimum, lowest,
+    )  # fmt: skip
+    assert with_one.optimal == 1 and with_one.stable == 0 and with_one.speed == 0
+    assert with_one.value == pytest.approx(1 / K + (1 / K) / (6 * K))
+    assert with_one.value > without.value
+    assert without.value - without.final <= 1 / (2 * K)
+
+
+def test_sampled_settings_are_made_valid_and_set_removes_dimensions():
+    base = dict(prepare(build_parser().parse_args(["tune", *TINY, "--trials", "1"])).base)
+    settings = effective_settings(
+        base, {"batch_size": 128, "buffer_size": 500, "learning_starts": 2000, "hidden_size": 16,
+               "exploration_initial_eps": "none"},
+    )  # fmt: skip
+    assert settings["learning_starts"] == 500 and settings["hidden_sizes"] == [16, 16, 16]
+    assert settings["exploration_initial_eps"] is None
+    small = effective_settings(base, {"batch_size": 128, "learning_starts": 100})
+    assert small["learning_starts"] == 128
+    names = [d.name for d in SEARCH_SPACE]
+    assert "hidden_size" not in [d.name for d in search_space(["hidden_sizes"])]
+    assert [d.name for d in search_space(["learning_rate"])] == names[1:]
+
+
+# --- end to end -----------------------------------------------------------------------------
+
+
+def _read_lines(stream, lines: queue.Queue) -> None:
+    for line in stream:
+        lines.put(line)
+    lines.put(None)
+
+
+def test_interrupted_study_resumes_and_writes_a_preset_train_py_runs(tmp_path):
+    out = tmp_path / "tune"
+    flags = [*TINY, "--trials", "3", "--out", out]
+    process = subprocess.Popen(
+        tune_command(*flags), cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=_read_lines, args=(process.stdout, lines), daemon=True).start()
+    seen, deadline = [], time.time() + 120
+    try:
+        while time.time() < deadline:  # trial 0 finished, trial 1 has 2 evaluations to go
+            line = lines.get(timeout=max(deadline - time.time(), 0.1))
+            assert line is not None, "tune ended before it could be interrupted: " + "".join(seen)
+            seen.append(line)
+            if line.startswith("trial 1: iteration 100/300"):
+                break
+        assert "trial 0: complete" in "".join(seen)
+        process.send_signal(signal.SIGINT)
+        stderr = process.communicate(timeout=60)[1]
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode != 0
+    assert "Traceback" not in stderr
+    assert stderr.strip().splitlines() == ["interrupted; rerun the same command to resume"]
+    interrupted = [t for t in load(out).trials if t.user_attrs.get("interrupted") is True]
+    assert [(t.number, t.state) for t in interrupted] == [(1, TrialState.FAIL)]
+
+    resumed = run_tune(*flags, cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    study = load(out)
+    counted = [t for t in study.trials if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
+    assert len(counted) == 3
+    (retry,) = [t for t in study.trials if t.user_attrs.get("retry_of") == 1]
+    assert retry.number == 2 and retry.params == interrupted[0].params
+    assert retry.state in (TrialState.COMPLETE, TrialState.PRUNED)
+    assert "trial 2: started (retry of trial 1)" in resumed.stdout
+    assert (out / "trials" / "trial-1-s1000").is_dir()  # the half-written folder stays aside
+
+    complete = [t for t in study.trials if t.state == TrialState.COMPLETE]
+    assert len(complete) == 3
+    best = max(complete, key=lambda t: (t.value, -t.number))
+    preset = load_preset(str(out / "tuned.toml"))
+    expected = {
+        k: v for k, v in best.user_attrs["config"].items()
+        if k not in NOT_IN_PRESET and v is not None
+    }  # fmt: skip
+    assert preset.settings == expected
+    assert preset.found["trials"] == 3 and preset.found["seeds"] == "1000-1001"
+    assert preset.found["objective"] == pytest.approx(best.value)
+    assert preset.found["optimal"] == f"{best.user_attrs['score']['optimal']}/2"
+    assert preset.found["command"].startswith("sb3-sigma tune --learner sigma-delta")
+    for png in ("optimization_history.png", "param_importances.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = (out / "report.md").read_text()
+    assert f"Best trial: {best.number} (objective {best.value:.4f})" in report
+    assert "3 complete, 0 pruned, 1 failed" in report  # no pruning before 5 complete trials
+
+    train = subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), "--preset", str(out / "tuned.toml"),
+         "--iterations", "20", "--no-progress",
+         "--log-dir", str(tmp_path / "runs"), "--name", "preset"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert train.returncode == 0, train.stderr
+    config = json.loads((tmp_path / "runs" / "preset" / "config.json").read_text())
+    for key, value in expected.items():
+        assert config[key] == (20 if key == "iterations" else value), key
+    assert (
+        json.loads((tmp_path / "runs" / "preset" / "results.json").read_text())["iterations"] == 20
+    )
+
+    again = run_tune(*flags, cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    assert "already has 3 trials" in again.stdout
+    assert len(load(out).trials) == len(study.trials)
+
+
+def test_a_trial_below_the_median_is_pruned(tmp_path):
+    out = tmp_path / "tune"
+    flags = [*TINY, "--trials", "2", "--out", out, "--startup-trials", "1", "--pruner",
+             "median", "--warmup-fraction", "0"]  # fmt: skip
+    study = open_study(prepare(build_parser().parse_args(["tune", *map(str, flags)])))
+    study.add_trial(
+        optuna.trial.create_trial(value=10.0, intermediate_values={100: 10.0, 200: 10.0, 300: 10.0})
+    )
+    result = run_tune(*flags, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    trials = load(out).trials
+    assert [t.state for t in trials] == [TrialState.COMPLETE, TrialState.PRUNED]
+    assert list(trials[1].intermediate_values) == [100]
+    assert "trial 1: pruned at iteration 100" in result.stdout
+    seeds = sorted(p.name for p in (out / "trials").glob("trial-1-s1*"))
+    assert seeds == ["trial-1-s1000", "trial-1-s1001"]  # the runs started, then were pruned
+    assert not list((out / "trials").rglob("results.json"))
+    assert not (out / "tuned.toml").exists()  # no complete trial of this tune: no preset
+
+
+def test_one_line_errors(tmp_path):
+    unknown = run_tune(*TINY, "--trials", "1", "--out", tmp_path / "a", "--set", "lerning_rate=1",
+                       cwd=tmp_path)  # fmt: skip
+    assert_one_line_error(unknown, "--set lerning_rate", "unknown setting")
+    assert not (tmp_path / "a").exists()
+
+    out = tmp_path / "b"
+    flags = [*TINY, "--trials", "1", "--out", str(out)]
+    open_study(prepare(build_parser().parse_args(["tune", *flags])))
+    other = run_tune(*flags, "--set", "learning_rate=0.01", cwd=tmp_path)
+    assert_one_line_error(other, "other settings", "learning_rate", "use another --out")
+    assert not (out / "trials").exists() and len(load(out).trials) == 0
