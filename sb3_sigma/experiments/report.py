@@ -334,6 +334,15 @@ class Row:
         told = [first for first in firsts if first is not None]
         return [first for first in told if not math.isinf(first)], len(told)
 
+    def core_seconds(self) -> float:
+        """The mean core time of a finished run: its ``wall_seconds`` shared by the seeds that
+        trained in its process (``seeds_in_process``; a batch's wall time is the batch's)."""
+        shares = [
+            r.results.get("wall_seconds", math.nan) / r.results.get("seeds_in_process", 1)
+            for r in self.finished
+        ]
+        return float(np.mean(shares)) if shares else math.nan
+
     def budget(self) -> dict[str, str]:
         """Each budget setting's value(s) over the finished runs (a range where they differ)."""
         used = {}
@@ -556,13 +565,12 @@ def markdown_table(sweep: Sweep, rows: list[Row], figures: dict[str, str]) -> st
         )
     lines += ["", "## Budget actually used", ""]
     lines += [
-        "| configuration | " + " | ".join(BUDGET_COLUMNS) + " | mean wall s per run |",
+        "| configuration | " + " | ".join(BUDGET_COLUMNS) + " | core-seconds per run |",
         "|---|" + "---|" * (len(BUDGET_COLUMNS) + 1),
     ]
     for row in rows:
         budget = row.budget()
-        walls = [r.results.get("wall_seconds", math.nan) for r in row.finished]
-        wall = _fmt(float(np.mean(walls)) if walls else math.nan, 1)
+        wall = _fmt(row.core_seconds(), 1)
         lines.append(
             f"| {row.name} | " + " | ".join(budget[k] for k in BUDGET_COLUMNS) + f" | {wall} |"
         )
@@ -584,7 +592,7 @@ CSV_COLUMNS = (
     "not_equilibrium", "equilibrium_optimum_unknown", "thesis_mean", "thesis_std",
     "thesis_optimal", "thesis_runs", "thesis_wilson_low", "thesis_wilson_high", "fisher_p",
     "verdict", "first_optimal_median", "first_optimal_reached", "first_optimal_runs",
-    *BUDGET_COLUMNS, "mean_wall_seconds", "note",
+    *BUDGET_COLUMNS, "core_seconds_per_run", "note",
 )  # fmt: skip
 
 
@@ -594,7 +602,6 @@ def csv_rows(sweep: Sweep, rows: list[Row]) -> list[dict]:
     for row in rows:
         c, counts, thesis = Comparison.of(row), row.counts(), row.thesis or {}
         reached, told = row.first_optimal()
-        walls = [r.results.get("wall_seconds", math.nan) for r in row.finished]
         records.append(
             {
                 "experiment": sweep.name,
@@ -627,7 +634,7 @@ def csv_rows(sweep: Sweep, rows: list[Row]) -> list[dict]:
                 "first_optimal_reached": len(reached) if told else "",
                 "first_optimal_runs": told or "",
                 **{k: v.replace(",", "") if v != "-" else "" for k, v in row.budget().items()},
-                "mean_wall_seconds": _csv(float(np.mean(walls)) if walls else math.nan),
+                "core_seconds_per_run": _csv(row.core_seconds()),
                 "note": "thesis budget" if manifest.get("thesis_budget") else NOT_THESIS_NOTE,
             }
         )

@@ -135,16 +135,18 @@ class Dimension:
 #: What ``sb3-sigma tune`` searches, in this order (names are ``RunConfig`` fields but
 #: ``hidden_size``, the width of every timestep's hidden layer, 0 for a linear network). A
 #: ``--set`` of a setting removes its dimension; ``exploration_fraction`` is searched only when
-#: ``exploration_initial_eps`` is not none (epsilon then falls linearly, SB3's schedule).
+#: ``exploration_initial_eps`` is not none (epsilon then falls linearly, SB3's schedule). Batch
+#: sizes stop at 64 and gradient steps at 2: a sigma learner's step is dominated by its
+#: minibatch of 2,602-wide inputs, so 128 or 4 made a trial cost 2 to 4 times as much.
 SEARCH_SPACE: tuple[Dimension, ...] = (
     Dimension("learning_rate", low=1e-4, high=3e-2),
     Dimension("reward_scale", choices=(0.01, 0.03, 0.1, 0.3, 1.0)),
-    Dimension("batch_size", choices=(16, 32, 64, 128)),
+    Dimension("batch_size", choices=(16, 32, 64)),
     Dimension("buffer_size", choices=(500, 1000, 2000, 5000, 10000, 20000)),
     Dimension("learning_starts", choices=(100, 250, 500, 1000, 2000)),
     Dimension("target_update_interval", choices=(1, 10, 50, 100, 250, 500, 1000)),
     Dimension("tau", choices=(1.0, 0.5, 0.1, 0.01)),
-    Dimension("gradient_steps", choices=(1, 2, 4)),
+    Dimension("gradient_steps", choices=(1, 2)),
     Dimension("epsilon", choices=(0.01, 0.05, 0.1, 0.2, 0.3)),
     Dimension("exploration_initial_eps", choices=(_NONE, 0.5, 1.0)),
     Dimension(
