@@ -119,6 +119,20 @@ def test_overrides_reach_train_py_flags(tmp_path):
     assert to_arguments({"progress": True}) == []
 
 
+def test_a_configuration_can_start_from_a_preset(tmp_path):
+    from sb3_sigma.learning.presets import Preset, write_preset
+
+    settings = {"learning_rate": 0.02, "batch_size": 16, "double_dqn": True, "buffer_size": 300}
+    write_preset(tmp_path / "p.toml", Preset("p", "test", settings, {"date": "2026-12-14"}))
+    text = f'[[configuration]]\nname = "a"\npreset = "{tmp_path / "p.toml"}"\nbatch-size = 8\n'
+    plan = plan_sweep(load_experiment(write_experiment(tmp_path, text)), tmp_path / "out", seeds=1)
+    config = plan.configs["a-s0"]
+    assert (config.learning_rate, config.double_dqn) == (0.02, True)  # the preset's
+    assert config.buffer_size == 300  # the configuration's preset wins over [settings]
+    assert config.batch_size == 8  # and the configuration's own keys over its preset
+    assert config.iterations == 200  # [settings], which the preset leaves alone
+
+
 def test_progress_line_counts_and_eta():
     class Sink:
         text = ""
@@ -155,6 +169,7 @@ def test_progress_line_counts_and_eta():
          "valid combinations are"),
         ('[[configuration]]\nname = "a/b"\n', "must be letters"),
         ("seeds = 0\n", "seeds must be"),
+        ('[[configuration]]\nname = "a"\npreset = "fastest"\n', "'fastest' is not a preset"),
     ],
 )  # fmt: skip
 def test_bad_experiment_files_give_one_line(tmp_path, capsys, text, fragment):

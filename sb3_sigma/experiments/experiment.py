@@ -9,7 +9,8 @@ file's own ``[budget.NAME]`` replaces a shared one of that name, or, with ``exte
 adds its settings to that shared budget. Keys are ``train.py`` flags
 without the dashes (``learning-rate`` or ``learning_rate``), checked against the one schema of run
 settings (:mod:`sb3_sigma.learning.config`); precedence, lowest first: ``[settings]``, the
-configuration, the budget, ``--set KEY=VALUE`` on the command line.
+configuration, the budget, ``--set KEY=VALUE`` on the command line. Any of these tables may say
+``preset = "fast"``: that preset's settings, which the table's other keys override.
 
 :func:`load_experiment` reads and checks a file into an :class:`Experiment`;
 :func:`resolve_settings` merges one configuration's settings under a budget and
@@ -36,6 +37,7 @@ else:  # pragma: no cover - Python 3.10
 from ..core.problems import BUILT_IN
 from ..errors import ConfigError
 from ..learning.config import MANAGED_KEYS, RunConfig, coerce, field_name
+from ..learning.presets import load_preset
 
 EXPERIMENT_KEYS = {"experiment", "title", "seeds", "first_seed", "settings", "budget"}
 EXPERIMENT_KEYS |= {"configuration", "group", "description"}
@@ -276,10 +278,18 @@ def shared_budgets() -> dict[str, dict[str, Any]]:
 
 
 def _settings(table: Any, where: str) -> dict[str, Any]:
-    """Check a table of run settings; keys become :class:`RunConfig` field names."""
+    """Check a table of run settings; keys become :class:`RunConfig` field names. A key
+    ``preset = "NAME"`` stands for that preset's settings (``train.py --preset``), which the
+    table's other keys override."""
     if not isinstance(table, dict):
         raise ConfigError(f"{where}: expected a table of train.py settings, got {table!r}")
     settings: dict[str, Any] = {}
+    if "preset" in table:
+        table = dict(table)
+        try:
+            settings.update(load_preset(str(table.pop("preset"))).settings)
+        except ConfigError as error:
+            raise ConfigError(f"{where}: {error}") from None
     for key, value in table.items():
         name = field_name(key)
         if name is None:
