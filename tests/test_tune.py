@@ -16,6 +16,7 @@ from optuna.trial import TrialState
 
 from sb3_sigma.cli import build_parser
 from sb3_sigma.experiments.tune import (
+    PRESET_IDENTITY,
     SEARCH_SPACE,
     effective_settings,
     open_study,
@@ -23,6 +24,7 @@ from sb3_sigma.experiments.tune import (
     score_trial,
     search_space,
 )
+from sb3_sigma.learning.config import DEFAULTS
 from sb3_sigma.learning.presets import load_preset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -186,6 +188,7 @@ def test_interrupted_study_resumes_and_writes_a_preset_train_py_runs(tmp_path):
     expected = {
         k: v for k, v in best.user_attrs["config"].items()
         if k not in NOT_IN_PRESET and v is not None
+        and (k in PRESET_IDENTITY or v != getattr(DEFAULTS, k))
     }  # fmt: skip
     assert preset.settings == expected
     assert preset.found["trials"] == 3 and preset.found["seeds"] == "1000-1001"

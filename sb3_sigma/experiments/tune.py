@@ -88,6 +88,8 @@ FLAG_KEYS = {
 NOT_IN_PRESET = (
     "problem", "horizon", "discount", "seed", "log_dir", "name", "progress", "torch_threads",
 )  # fmt: skip
+#: What a preset always says, default or not: the learner it was tuned for, and its budget.
+PRESET_IDENTITY = ("learner", "exploration", "statistic", "iterations")
 #: Optuna's heartbeat: a trial whose worker stopped beating this long ago is failed and retried.
 HEARTBEAT_SECONDS = 60
 GRACE_SECONDS = 180
@@ -841,9 +843,15 @@ def tuned_trials(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
 
 
 def preset_settings(trial: optuna.trial.FrozenTrial) -> dict[str, Any]:
-    """A trial's effective settings but its problem and bookkeeping (:data:`NOT_IN_PRESET`)."""
+    """A trial's effective settings but its problem and bookkeeping (:data:`NOT_IN_PRESET`):
+    the learner it was tuned for (:data:`PRESET_IDENTITY`) and every other setting that is not
+    ``train.py``'s default."""
     config = trial.user_attrs["config"]
-    return {k: v for k, v in config.items() if k not in NOT_IN_PRESET and v is not None}
+    return {
+        k: v for k, v in config.items()
+        if k not in NOT_IN_PRESET and v is not None
+        and (k in PRESET_IDENTITY or v != getattr(DEFAULTS, k))
+    }  # fmt: skip
 
 
 def write_tuned_preset(study: optuna.Study, setup: TuneSetup, best: Any) -> Path:
@@ -1081,8 +1089,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add("--startup-trials", type=non_negative_int, default=5, metavar="N",
         help="random trials before TPE, and complete trials before the pruner prunes "
         "(default 5)")  # fmt: skip
-    add("--warmup-fraction", type=_fraction, default=0.2, metavar="F",
-        help="no pruning in the first F of the iterations (default 0.2)")  # fmt: skip
+    add("--warmup-fraction", type=_fraction, default=0.5, metavar="F",
+        help="no pruning in the first F of the iterations (default 0.5: earlier, before any "
+        "seed is optimal, the objective is its closeness tie-break alone)")  # fmt: skip
     add("--set", dest="assignments", action="append", default=[], metavar="KEY=VALUE",
         help="fix a train.py setting for every trial and take it out of the search "
         "(repeatable)")  # fmt: skip
