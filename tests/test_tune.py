@@ -16,6 +16,7 @@ from optuna.trial import TrialState
 
 from sb3_sigma.cli import build_parser
 from sb3_sigma.experiments.tune import (
+    NOT_IN_PRESET,
     PRESET_IDENTITY,
     SEARCH_SPACE,
     effective_settings,
@@ -34,8 +35,6 @@ TINY = [
     "--learner", "sigma-delta", "--seeds-per-trial", "2", "--iterations", "300",
     "--evaluations", "3", "--set", "eval_episodes=10", "--set", "final_eval_episodes=50",
 ]  # fmt: skip
-NOT_IN_PRESET = ("problem", "horizon", "discount", "seed", "log_dir", "name", "progress",
-                 "torch_threads")  # fmt: skip
 
 
 def tune_command(*args) -> list[str]:

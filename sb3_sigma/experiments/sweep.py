@@ -50,7 +50,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from ..console import positive_int
+from ..console import duration_text, positive_int
 from ..errors import ConfigError, RunError, SweepError
 from ..learning.config import (
     MAX_SEEDS,
@@ -727,8 +727,9 @@ class Progress:
         eta = self.eta_seconds(pending, running_ages)
         line = (
             f"{self.label}: {done}/{self.total} done, {len(running_ages)} running, "
-            f"{failed} failed, {pending} pending | elapsed {_duration(time.time() - self.start)}"
-            f" | ETA {'?' if eta is None else _duration(eta)}"
+            f"{failed} failed, {pending} pending | elapsed "
+            f"{duration_text(time.time() - self.start)}"
+            f" | ETA {'?' if eta is None else duration_text(eta)}"
         )
         counts = line.split(" | ")[0]
         now = time.time()
@@ -740,15 +741,6 @@ class Progress:
             self.stream.write(line + "\n")
             self.last_line, self.last_time = counts, now
         self.stream.flush()
-
-
-def _duration(seconds: float) -> str:
-    seconds = int(round(seconds))
-    hours, rest = divmod(seconds, 3600)
-    minutes, secs = divmod(rest, 60)
-    if hours:
-        return f"{hours}h{minutes:02d}m"
-    return f"{minutes}m{secs:02d}s" if minutes else f"{secs}s"
 
 
 # --- engines ----------------------------------------------------------------------------------
@@ -1172,7 +1164,7 @@ def main(args: argparse.Namespace) -> int:
     print(
         f"{experiment.name} ({budget}): {summary.finished} finished now, {summary.skipped} "
         f"already finished, {summary.failed} failed, of {len(plan.runs)} runs in "
-        f"{_duration(summary.wall_seconds)}; manifest {plan.out_dir / MANIFEST}"
+        f"{duration_text(summary.wall_seconds)}; manifest {plan.out_dir / MANIFEST}"
     )
     for name, error in summary.failures.items():
         log = plan.out_dir / "logs" / f"{summary.logs.get(name, name)}.err"

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ..console import non_negative_int, positive_int
+from ..console import duration_text, non_negative_int, positive_int, unit_fraction
 from ..errors import ConfigError
 from ..learning.config import (
     DEFAULTS,
@@ -404,8 +404,6 @@ def prepare(args: argparse.Namespace, command: Sequence[str] | None = None) -> T
             f"--evaluations {args.evaluations} exceeds --iterations {args.iterations}; evaluate "
             "at most once per iteration"
         )
-    if not 0.0 <= args.warmup_fraction <= 1.0:
-        raise ConfigError(f"--warmup-fraction must be in [0, 1], got {args.warmup_fraction}")
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", args.preset_name):
         raise ConfigError(f"--preset-name {args.preset_name!r}: use letters, digits, _ . -")
     if args.seeds_per_trial > MAX_SEEDS:
@@ -668,19 +666,9 @@ class Interrupts:
             self.armed = armed
         self.check()
 
-    @contextlib.contextmanager
-    def installed(self) -> Iterator[None]:
+    def installed(self) -> contextlib.AbstractContextManager[None]:
         """This handler for SIGINT in the block (where the main thread runs it)."""
-        import threading
-
-        if threading.current_thread() is not threading.main_thread():
-            yield
-            return
-        previous = signal.signal(signal.SIGINT, self.handler)
-        try:
-            yield
-        finally:
-            signal.signal(signal.SIGINT, previous)
+        return sigint_handler(self.handler)
 
 
 class Objective:
@@ -810,15 +798,21 @@ def run_workers(setup: TuneSetup) -> list[int]:
     return [int(process.exitcode or 0) for process in workers]
 
 
-@contextlib.contextmanager
-def ignored_interrupts() -> Iterator[None]:
+def ignored_interrupts() -> contextlib.AbstractContextManager[None]:
     """Ignore Ctrl-C while the block runs (writing the outputs of a stopped tune)."""
+    return sigint_handler(signal.SIG_IGN)
+
+
+@contextlib.contextmanager
+def sigint_handler(handler: Any) -> Iterator[None]:
+    """``handler`` for SIGINT while the block runs, where the main thread runs it (elsewhere
+    Python cannot install one: the block runs unchanged)."""
     import threading
 
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    previous = signal.signal(signal.SIGINT, handler)
     try:
         yield
     finally:
@@ -900,15 +894,6 @@ def _seconds(trial: Any) -> float:
     return (trial.datetime_complete - trial.datetime_start).total_seconds()
 
 
-def _duration(seconds: float) -> str:
-    seconds = int(round(seconds))
-    hours, rest = divmod(seconds, 3600)
-    minutes, seconds = divmod(rest, 60)
-    if hours:
-        return f"{hours}h {minutes:02d}m"
-    return f"{minutes}m {seconds:02d}s" if minutes else f"{seconds}s"
-
-
 def report_lines(study: optuna.Study, setup: TuneSetup, notes: Sequence[str]) -> list[str]:
     """``report.md``: the best trials, the counts by state and the wall time."""
     from optuna.trial import TrialState
@@ -940,8 +925,8 @@ def report_lines(study: optuna.Study, setup: TuneSetup, notes: Sequence[str]) ->
         f"- trials: {counts[TrialState.COMPLETE]} complete, {counts[TrialState.PRUNED]} pruned, "
         f"{counts[TrialState.FAIL]} failed, {counts[TrialState.RUNNING]} running, "
         f"{counts[TrialState.WAITING]} waiting (--trials {setup.trials})",
-        f"- wall time: {_duration(sum(_seconds(t) for t in trials))} of trials, "
-        f"{_duration(span)} from the first start to the last end",
+        f"- wall time: {duration_text(sum(_seconds(t) for t in trials))} of trials, "
+        f"{duration_text(span)} from the first start to the last end",
         f"- storage `{hide_password(setup.storage)}`, study `{setup.study_name}`",
         "",
     ]
@@ -1041,13 +1026,6 @@ def write_outputs(study: optuna.Study, setup: TuneSetup) -> Path | None:
 # --- the command line -------------------------------------------------------------------------
 
 
-def _fraction(text: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``sb3-sigma tune`` flags."""
     add = parser.add_argument
@@ -1089,7 +1067,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add("--startup-trials", type=non_negative_int, default=5, metavar="N",
         help="random trials before TPE, and complete trials before the pruner prunes "
         "(default 5)")  # fmt: skip
-    add("--warmup-fraction", type=_fraction, default=0.5, metavar="F",
+    add("--warmup-fraction", type=unit_fraction, default=0.5, metavar="F",
         help="no pruning in the first F of the iterations (default 0.5: earlier, before any "
         "seed is optimal, the objective is its closeness tie-break alone)")  # fmt: skip
     add("--set", dest="assignments", action="append", default=[], metavar="KEY=VALUE",
@@ -1147,11 +1125,12 @@ def _finish(study: optuna.Study, setup: TuneSetup, seconds: float) -> str:
     preset = write_outputs(study, setup)
     done = counted_trials(study)
     if preset is None:
-        return f"{setup.study_name}: {done} trials, none complete yet ({_duration(seconds)})"
+        return f"{setup.study_name}: {done} trials, none complete yet ({duration_text(seconds)})"
     best = tuned_trials(study)[0]
     score = best.user_attrs.get("score", {})
     return (
-        f"{setup.study_name}: {done} of --trials {setup.trials} trials in {_duration(seconds)}; "
+        f"{setup.study_name}: {done} of --trials {setup.trials} trials in "
+        f"{duration_text(seconds)}; "
         f"best trial {best.number}, objective {best.value:.4f}, {score.get('optimal')}/"
         f"{len(setup.seeds)} optimal; wrote {preset} and {Path(setup.out) / REPORT_FILE}"
     )
