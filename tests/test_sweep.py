@@ -13,10 +13,11 @@ from pathlib import Path
 import pytest
 
 from sb3_sigma.cli import main as cli_main
-from sb3_sigma.errors import ConfigError
+from sb3_sigma.errors import ConfigError, SweepError
 from sb3_sigma.experiments.experiment import load_experiment, parse_assignments
 from sb3_sigma.experiments.sweep import (
     Progress,
+    check_consistent,
     execute_batch,
     lock_path,
     plan_batches,
@@ -117,6 +118,21 @@ def test_overrides_reach_train_py_flags(tmp_path):
         "--force-policy", "OL,Li", "--no-progress",
     ]  # fmt: skip
     assert to_arguments({"progress": True}) == []
+
+
+def test_a_run_made_before_a_setting_existed_counts_as_that_settings_default(tmp_path):
+    experiment = load_experiment(write_experiment(tmp_path, '[[configuration]]\nname = "a"\n'))
+    plan = plan_sweep(experiment, tmp_path / "out", seeds=1)
+    run_dir = Path(plan.runs[0].run_dir)
+    run_dir.mkdir(parents=True)
+    older = plan.configs["a-s0"].to_dict()
+    del older["optimizer"], older["exploration_fraction"]  # settings added later, at defaults
+    (run_dir / "config.json").write_text(json.dumps(older))
+    check_consistent(plan)  # no error: the old run used the defaults
+    older["learning_rate"] = 0.5
+    (run_dir / "config.json").write_text(json.dumps(older))
+    with pytest.raises(SweepError, match="learning_rate 0.5 -> "):
+        check_consistent(plan)
 
 
 def test_a_configuration_can_start_from_a_preset(tmp_path):

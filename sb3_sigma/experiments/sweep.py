@@ -53,6 +53,7 @@ from typing import Any, TextIO
 from ..console import duration_text, positive_int
 from ..errors import ConfigError, RunError, SweepError
 from ..learning.config import (
+    DEFAULTS,
     MAX_SEEDS,
     RunConfig,
     is_thesis_budget,
@@ -673,15 +674,20 @@ def _merge_configurations(previous: list[dict], experiment: Experiment, used: se
 def check_consistent(plan: SweepPlan) -> None:
     """Refuse to mix runs of other settings into a sweep folder.
 
+    A setting added after a run was made is absent from its ``config.json``; the run used that
+    setting's default (every new setting's default keeps the old behaviour), so it is compared
+    as the default.
+
     :raises SweepError: an existing run folder whose ``config.json`` differs from the plan.
     """
     ignored = {"log_dir", "progress", "name"}
+    defaults = DEFAULTS.to_dict()
     for spec in plan.runs:
         path = RunFolder(Path(spec.run_dir)).config
         if not path.is_file():
             continue
         try:
-            saved = json.loads(path.read_text())
+            saved = {**defaults, **json.loads(path.read_text())}
         except json.JSONDecodeError:
             continue  # a run that died while starting; it is started again
         wanted = plan.configs[spec.name].to_dict()
