@@ -267,6 +267,23 @@ def test_epsilon_schedule_gradient_steps_and_adam_reach_the_learners(tmp_path):
     assert type(learner.policy.optimizer) is th.optim.Adam
 
 
+def test_rmsprop_alpha_reaches_every_optimizer(tmp_path):
+    """--rmsprop-alpha is the smoothing constant of every network's RMSprop, the lazy sparse
+    one included; the default is torch's 0.99."""
+    assert RunConfig().rmsprop_alpha == th.optim.RMSprop([th.zeros(1)]).defaults["alpha"]
+    runs = {}
+    for alpha in (0.99, 0.9):
+        trainer = Trainer(small(rmsprop_alpha=alpha, sparse_inputs="on"), tmp_path / str(alpha))
+        optimizers = [learner.policy.optimizer for chain in trainer.learners for learner in chain]
+        assert {group["alpha"] for o in optimizers for group in o.param_groups} == {alpha}
+        for _ in range(30):
+            trainer.run_iteration()
+        runs[alpha] = th.cat(
+            [p.detach().flatten() for p in trainer.learners[0][2].q_net.parameters()]
+        )
+    assert not th.equal(runs[0.99], runs[0.9])
+
+
 def test_new_options_resume_bit_for_bit(tmp_path):
     """A run with every option of the tuner, checkpointed halfway and restored into a new
     trainer, ends with the networks of the run that never stopped."""

@@ -60,6 +60,7 @@ class Setting:
     :param minimum: the smallest allowed value (of every item, for ``ints``).
     :param maximum: the largest allowed value.
     :param above: values must be strictly greater than this.
+    :param below: values must be strictly less than this.
     :param optional: ``None`` is allowed (``none`` on the command line).
     :param aliases: further flags for the same setting.
     :param budget: part of a run's budget: a run has the thesis's budget only when every budget
@@ -73,6 +74,7 @@ class Setting:
     minimum: float | None = None
     maximum: float | None = None
     above: float | None = None
+    below: float | None = None
     optional: bool = False
     aliases: tuple[str, ...] = ()
     budget: bool = False
@@ -142,6 +144,9 @@ class RunConfig:
     optimizer: str = _setting("rmsprop", "optimizer of every network (SB3's optimizer_class): "
                               "RMSprop (the thesis) or Adam", "str", choices=tuple(OPTIMIZERS),
                               budget=True)  # fmt: skip
+    rmsprop_alpha: float = _setting(0.99, "smoothing constant of RMSprop's squared-gradient "
+                                    "average (torch's alpha, 0.99; Keras and TensorFlow use 0.9)",
+                                    "float", above=0.0, below=1.0, budget=True)  # fmt: skip
     gradient_steps: int = _setting(1, "gradient steps of every learner per iteration (SB3's)",
                                    "int", minimum=1, budget=True)  # fmt: skip
     tau: float = _setting(1.0, "target update coefficient (SB3's): 1 copies the online network "
@@ -404,6 +409,7 @@ def _check(name: str, value: Any) -> None:
                 (s.minimum is not None and v < s.minimum)
                 or (s.maximum is not None and v > s.maximum)
                 or (s.above is not None and v <= s.above)
+                or (s.below is not None and v >= s.below)
             ):
                 raise ConfigError(f"{flag(name)} must be {_range_text(s)}, got {v}")
 
@@ -414,9 +420,12 @@ def _range_text(s: Setting) -> str:
         low = f"greater than {s.above:g}"
     elif s.minimum is not None:
         low = f"at least {s.minimum:g}"
-    if low and s.maximum is not None:
-        return f"{low} and at most {s.maximum:g}"
-    return low or f"at most {s.maximum:g}"
+    high = None
+    if s.below is not None:
+        high = f"less than {s.below:g}"
+    elif s.maximum is not None:
+        high = f"at most {s.maximum:g}"
+    return " and ".join(text for text in (low, high) if text)
 
 
 def value_text(name: str, value: Any) -> str:

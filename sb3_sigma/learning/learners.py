@@ -59,6 +59,11 @@ def new_memory(problem: DecPOMDP, config: RunConfig, layouts, n_seeds: int = 1) 
     return EpisodeMemory(config.buffer_size, n, h, sigma_sizes, rule_sizes, n_seeds)
 
 
+def optimizer_kwargs(config: RunConfig) -> dict:
+    """The keyword arguments of every network's optimizer (SB3's ``optimizer_kwargs``)."""
+    return {"alpha": config.rmsprop_alpha} if config.optimizer == "rmsprop" else {}
+
+
 def build_learners(
     views: Sequence[Sequence[AgentTimestepView]],
     config: RunConfig,
@@ -98,6 +103,7 @@ def build_learners(
                     policy_kwargs={
                         "net_arch": [hidden] if hidden > 0 else [],
                         "optimizer_class": getattr(th.optim, OPTIMIZERS[config.optimizer]),
+                        "optimizer_kwargs": optimizer_kwargs(config),
                     },
                     replay_buffer_kwargs={
                         "memory": memory,
