@@ -197,6 +197,37 @@ def test_initialisation_is_sb3s_mlp_policy_under_each_seed():
             assert th.equal(a, b)
 
 
+def test_glorot_initialisation_is_keras_dense_under_each_seed(tmp_path):
+    """``weight_init="glorot"``: Glorot-uniform weights (limit sqrt(6 / (in + out))), zero
+    biases, target equal to online, each seed from its own generator whatever its companions;
+    the exported seed is SB3's plain zip with those weights."""
+    kwargs = {"net_arch": [8], "optimizer_class": th.optim.RMSprop, "weight_init": "glorot"}
+    batch = learner(SEEDS, policy_kwargs=kwargs)
+    alone = learner([SEEDS[2]], policy_kwargs=kwargs)
+    default = learner(SEEDS)
+    for k in range(len(SEEDS)):
+        online = seed_parameters(batch, k)
+        for layer in batch.q_net.layers:
+            n_out, n_in = layer.weight.shape[1:]
+            limit = math.sqrt(6 / (n_in + n_out))
+            weight = layer.weight[k]
+            assert weight.abs().max() <= limit and weight.abs().max() > 0.5 * limit
+            assert th.equal(layer.bias[k], th.zeros(n_out))
+        half = len(online) // 2
+        for a, b in zip(online[:half], online[half:], strict=True):
+            assert th.equal(a, b)  # the target starts as the online network
+        assert not th.equal(online[0], seed_parameters(default, k)[0])
+    for a, b in zip(seed_parameters(batch, 2), seed_parameters(alone, 0), strict=True):
+        assert th.equal(a, b)
+    batch.save_seed(1, tmp_path / "seed.zip")
+    plain = DQN.load(tmp_path / "seed.zip")
+    assert type(plain.policy) is DQNPolicy
+    for a, b in zip(plain.q_net.parameters(), batch.q_net.parameters(), strict=True):
+        assert th.equal(a, b[1])
+    with pytest.raises(ValueError, match="weight_init must be one of torch, glorot"):
+        learner(SEEDS, policy_kwargs={**kwargs, "weight_init": "he"})
+
+
 def test_exported_seed_is_a_standard_sb3_zip(tmp_path):
     data, data_next = data_for(SEEDS)
     head, tail = chain(SEEDS, data, data_next, hidden=8)

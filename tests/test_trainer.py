@@ -288,7 +288,8 @@ def test_new_options_resume_bit_for_bit(tmp_path):
     """A run with every option of the tuner, checkpointed halfway and restored into a new
     trainer, ends with the networks of the run that never stopped."""
     options = dict(optimizer="adam", tau=0.3, target_update_interval=4, gradient_steps=2,
-                   double_dqn=True, exploration_initial_eps=1.0, loss="huber")  # fmt: skip
+                   double_dqn=True, exploration_initial_eps=1.0, loss="huber",
+                   weight_init="glorot")  # fmt: skip
     whole = Trainer(small(**options), tmp_path / "whole")
     for _ in range(40):
         whole.run_iteration()

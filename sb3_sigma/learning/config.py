@@ -33,6 +33,8 @@ STATISTICS = ("aoh", "oh")
 LOSSES = {"mse": "mse_loss", "huber": "smooth_l1_loss"}
 #: Optimizer name -> the ``torch.optim`` class of every network.
 OPTIMIZERS = {"rmsprop": "RMSprop", "adam": "Adam"}
+#: The networks' initialisations: torch's ``nn.Linear`` and Keras's ``Dense`` (Glorot, zero bias).
+WEIGHT_INITS = ("torch", "glorot")
 
 #: Strategies whose decision rules are deterministic (the only ones the OH statistic allows).
 DETERMINISTIC_EXPLORATIONS = ("individual-rules", "joint-rules", "sequenced")
@@ -147,6 +149,10 @@ class RunConfig:
     rmsprop_alpha: float = _setting(0.99, "smoothing constant of RMSprop's squared-gradient "
                                     "average (torch's alpha, 0.99; Keras and TensorFlow use 0.9)",
                                     "float", above=0.0, below=1.0, budget=True)  # fmt: skip
+    weight_init: str = _setting("torch", "initial weights: torch's nn.Linear (kaiming-uniform "
+                                "weights and biases) or Keras's Dense (glorot: Glorot-uniform "
+                                "weights, zero biases)", "str", choices=WEIGHT_INITS,
+                                budget=True)  # fmt: skip
     gradient_steps: int = _setting(1, "gradient steps of every learner per iteration (SB3's)",
                                    "int", minimum=1, budget=True)  # fmt: skip
     tau: float = _setting(1.0, "target update coefficient (SB3's): 1 copies the online network "

@@ -382,7 +382,9 @@ class NextStepDQN(DQN):
         """
         if not 0 <= k < self.n_seeds:
             raise IndexError(f"seed index {k} out of range for {self.n_seeds} seeds")
-        policy_kwargs = {key: v for key, v in self.policy_kwargs.items() if key != "seeds"}
+        policy_kwargs = {  # SB3's DQNPolicy takes neither; the initialisation is overwritten
+            key: v for key, v in self.policy_kwargs.items() if key not in ("seeds", "weight_init")
+        }
         lone = NextStepDQN(
             DQNPolicy,
             None,

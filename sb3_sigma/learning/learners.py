@@ -104,6 +104,7 @@ def build_learners(
                         "net_arch": [hidden] if hidden > 0 else [],
                         "optimizer_class": getattr(th.optim, OPTIMIZERS[config.optimizer]),
                         "optimizer_kwargs": optimizer_kwargs(config),
+                        "weight_init": config.weight_init,
                     },
                     replay_buffer_kwargs={
                         "memory": memory,

@@ -14,7 +14,8 @@ gradient and optimizer state.
 ``uniform_(-1/sqrt(fan_in), 1/sqrt(fan_in))``). So a seed's initial parameters depend on its
 own seed only, never on its companions or on the global RNG, and they are exactly those of SB3's
 standard ``MlpPolicy`` built right after ``torch.manual_seed(seeds[k])``, which is what SB3's
-``DQN(..., seed=seeds[k])`` does (tested).
+``DQN(..., seed=seeds[k])`` does (tested). ``weight_init="glorot"`` draws Keras's default instead
+(``Dense``: Glorot-uniform weights, zero biases), from the same generator.
 
 Why ``baddbmm`` on feature-major columns (``W x + b`` per seed, see :class:`BatchedLinear`): it
 was the fastest form measured on one CPU thread (torch 2.13; one RMSprop TD step, batch 50): as
@@ -37,6 +38,8 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.dqn.policies import DQNPolicy
 from torch import nn
 
+from .config import WEIGHT_INITS
+
 
 class BatchedLinear(nn.Module):
     """K independent ``nn.Linear(in_features, out_features)`` layers, one per seed.
@@ -58,9 +61,16 @@ class BatchedLinear(nn.Module):
         self.weight = nn.Parameter(th.empty(n_seeds, out_features, in_features))
         self.bias = nn.Parameter(th.empty(n_seeds, out_features))
 
-    def reset_seed(self, k: int, generator: th.Generator) -> None:
-        """Draw seed ``k``'s slice from ``generator`` exactly as ``nn.Linear`` draws its own."""
+    def reset_seed(self, k: int, generator: th.Generator, weight_init: str = "torch") -> None:
+        """Draw seed ``k``'s slice from ``generator``: exactly as ``nn.Linear`` draws its own
+        (``torch``), or as Keras's ``Dense`` does by default (``glorot``: Glorot-uniform weights,
+        zero biases)."""
         with th.no_grad():
+            if weight_init == "glorot":
+                if self.in_features > 0:
+                    nn.init.xavier_uniform_(self.weight[k], generator=generator)
+                self.bias[k].zero_()
+                return
             nn.init.kaiming_uniform_(self.weight[k], a=math.sqrt(5), generator=generator)
             bound = 1 / math.sqrt(self.in_features) if self.in_features > 0 else 0.0
             nn.init.uniform_(self.bias[k], -bound, bound, generator=generator)
@@ -91,6 +101,7 @@ class SeedBatchedQNetwork(BasePolicy):
     :param net_arch: hidden layer sizes, as SB3's (``[hidden]`` or ``[]``).
     :param activation_fn: the activation between layers.
     :param normalize_images: unused (flat inputs), kept for SB3's constructor contract.
+    :param weight_init: ``torch`` (``nn.Linear``'s) or ``glorot`` (Keras's ``Dense``'s).
     """
 
     action_space: spaces.Discrete
@@ -103,8 +114,13 @@ class SeedBatchedQNetwork(BasePolicy):
         net_arch: list[int] | None = None,
         activation_fn: type[nn.Module] = nn.ReLU,
         normalize_images: bool = True,
+        weight_init: str = "torch",
     ) -> None:
         super().__init__(observation_space, action_space, normalize_images=normalize_images)
+        if weight_init not in WEIGHT_INITS:
+            raise ValueError(
+                f"weight_init must be one of {', '.join(WEIGHT_INITS)}, got {weight_init!r}"
+            )
         if len(observation_space.shape) != 1:
             raise ValueError(
                 f"a seed-batched Q-network takes a flat Box input, got shape "
@@ -114,7 +130,7 @@ class SeedBatchedQNetwork(BasePolicy):
             raise ValueError("a seed-batched Q-network needs at least one seed")
         self.seeds = [int(seed) for seed in seeds]
         self.net_arch = [64, 64] if net_arch is None else list(net_arch)
-        self.activation_fn = activation_fn
+        self.activation_fn, self.weight_init = activation_fn, weight_init
         self.activation = activation_fn()
         sizes = [int(observation_space.shape[0]), *self.net_arch, int(action_space.n)]
         self.layers = nn.ModuleList(
@@ -124,7 +140,7 @@ class SeedBatchedQNetwork(BasePolicy):
         for k, seed in enumerate(self.seeds):
             generator = th.Generator().manual_seed(seed)
             for layer in self.layers:
-                layer.reset_seed(k, generator)
+                layer.reset_seed(k, generator, weight_init)
 
     @property
     def n_seeds(self) -> int:
@@ -232,7 +248,12 @@ class SeedBatchedQNetwork(BasePolicy):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(seeds=self.seeds, net_arch=self.net_arch, activation_fn=self.activation_fn)
+        data.update(
+            seeds=self.seeds,
+            net_arch=self.net_arch,
+            activation_fn=self.activation_fn,
+            weight_init=self.weight_init,
+        )
         return data
 
 
@@ -243,6 +264,7 @@ class SeedBatchedDQNPolicy(DQNPolicy):
     elementwise, every seed's slice follows exactly the trajectory of an independent optimizer.
 
     :param seeds: one seed per network slice (K = ``len(seeds)``).
+    :param weight_init: the networks' initialisation, see :class:`SeedBatchedQNetwork`.
     :param kwargs: SB3's ``DQNPolicy`` arguments (``net_arch``, ``activation_fn``,
         ``optimizer_class``, ...).
     """
@@ -250,8 +272,11 @@ class SeedBatchedDQNPolicy(DQNPolicy):
     q_net: SeedBatchedQNetwork
     q_net_target: SeedBatchedQNetwork
 
-    def __init__(self, *args, seeds: Sequence[int] = (0,), **kwargs) -> None:
+    def __init__(
+        self, *args, seeds: Sequence[int] = (0,), weight_init: str = "torch", **kwargs
+    ) -> None:
         self.seeds = [int(seed) for seed in seeds]  # before DQNPolicy builds the networks
+        self.weight_init = weight_init
         super().__init__(*args, **kwargs)
 
     @property
@@ -259,7 +284,9 @@ class SeedBatchedDQNPolicy(DQNPolicy):
         return len(self.seeds)
 
     def make_q_net(self) -> SeedBatchedQNetwork:
-        return SeedBatchedQNetwork(seeds=self.seeds, **self.net_args).to(self.device)
+        return SeedBatchedQNetwork(
+            seeds=self.seeds, weight_init=self.weight_init, **self.net_args
+        ).to(self.device)
 
     def seed_state_dict(self, k: int) -> dict[str, th.Tensor]:
         """Seed ``k``'s online and target networks as the state dict of SB3's ``DQNPolicy``
@@ -280,7 +307,7 @@ class SeedBatchedDQNPolicy(DQNPolicy):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(seeds=self.seeds)
+        data.update(seeds=self.seeds, weight_init=self.weight_init)
         return data
 
 
