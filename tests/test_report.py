@@ -19,6 +19,7 @@ from sb3_sigma.experiments.report import (
     Row,
     RunRecord,
     bootstrap_mean_band,
+    budget_label,
     classify,
     fisher_p_value,
     read_curves,
@@ -162,6 +163,13 @@ def test_bootstrap_band_brackets_the_mean():
     assert low[0] == high[0] == 1.0  # identical runs: no spread
     assert 2.0 <= low[1] < 4.0 < high[1] <= 6.0
     assert math.isnan(low[2]) and math.isnan(high[2])  # a single run has no band
+
+
+def test_the_thesis_budget_with_changed_settings_is_not_called_the_thesis_budget():
+    changed = budget_label({"budget": "thesis", "thesis_budget": False})
+    assert changed.startswith("THESIS BUDGET WITH CHANGED SETTINGS: NOT the thesis budget")
+    assert budget_label({"budget": "quick", "thesis_budget": False}).startswith("QUICK BUDGET: NOT")
+    assert budget_label({"budget": "thesis", "thesis_budget": True}) == "thesis budget"
 
 
 def test_markdown_table_has_counts_intervals_thesis_and_budget(known_sweep):

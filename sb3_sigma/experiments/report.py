@@ -443,10 +443,14 @@ def row_budget_label(manifest: dict, row: Row) -> str:
 
 
 def budget_label(manifest: dict) -> str:
-    """``thesis budget``, or the budget's name in capitals and that it is not the thesis's."""
+    """``thesis budget``, or the budget's name in capitals and that it is not the thesis's (the
+    budget named ``thesis`` whose runs change a setting: ``THESIS BUDGET WITH CHANGED
+    SETTINGS``)."""
     if manifest.get("thesis_budget"):
         return "thesis budget"
     label = f"{manifest.get('budget', '?').upper()} BUDGET"
+    if manifest.get("budget") == "thesis":
+        label += " WITH CHANGED SETTINGS"
     overrides = manifest.get("overrides") or {}
     if overrides:
         label += " with " + ", ".join(f"{key}={value}" for key, value in overrides.items())
@@ -504,8 +508,9 @@ def markdown_table(sweep: Sweep, rows: list[Row], figures: dict[str, str]) -> st
     """The whole Markdown report (nothing in it depends on where or when it is written)."""
     manifest = sweep.manifest
     labels = [row_budget_label(manifest, row) for row in rows]
+    against_thesis = ": reproduction" if any(row.thesis for row in rows) else ""
     lines = [
-        f"# {manifest.get('title', sweep.name)}: reproduction",
+        f"# {manifest.get('title', sweep.name)}{against_thesis}",
         "",
         f"**{_header_label(manifest, labels)}.**",
         "",
