@@ -99,6 +99,24 @@ def test_every_thesis_experiment_plans_under_both_budgets(tmp_path, name, config
         assert "not the thesis budget" in spec.record["note"].lower()
 
 
+def test_the_presets_experiment_plans_each_preset_unchanged(tmp_path):
+    """experiments/presets.toml: every configuration ``<preset>-<problem>`` is its preset's
+    settings on its problem, valid at its horizon (the h = 4 row sets four hidden sizes and its
+    own budget)."""
+    from sb3_sigma.learning.presets import available, load_preset
+
+    experiment = load_experiment(EXPERIMENTS / "presets.toml")
+    plan = plan_sweep(experiment, tmp_path, seeds=1)
+    own = {"fast-dectiger-h4-oh": {"hidden_sizes", "iterations", "eval_interval", "statistic"}}
+    for c in experiment.configurations:
+        name = max((p for p in available() if c.name.startswith(f"{p}-")), key=len)
+        config = plan.configs[f"{c.name}-s0"].validate()
+        kept = {k: v for k, v in load_preset(name).settings.items() if k not in own.get(c.name, ())}
+        assert {k: getattr(config, k) for k in kept} == kept, c.name
+    h4 = plan.configs["fast-dectiger-h4-oh-s0"]
+    assert (h4.horizon, h4.statistic, h4.hidden_sizes) == (4, "oh", [16, 16, 16, 16])
+
+
 def test_forced_starts_cover_the_five_policies_of_section_9_4(tmp_path):
     plan = plan_sweep(load_experiment(EXPERIMENTS / "table9.3.toml"), tmp_path, "quick")
     forced = {(c.net, tuple(c.force_policy)) for c in plan.configs.values()}
