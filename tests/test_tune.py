@@ -148,7 +148,8 @@ def test_interrupted_study_resumes_and_writes_a_preset_train_py_runs(tmp_path):
         text=True,
     )  # fmt: skip
     lines: queue.Queue = queue.Queue()
-    threading.Thread(target=_read_lines, args=(process.stdout, lines), daemon=True).start()
+    reader = threading.Thread(target=_read_lines, args=(process.stdout, lines), daemon=True)
+    reader.start()
     seen, deadline = [], time.time() + 120
     try:
         while time.time() < deadline:  # trial 0 finished, trial 1 has 2 evaluations to go
@@ -159,7 +160,9 @@ def test_interrupted_study_resumes_and_writes_a_preset_train_py_runs(tmp_path):
                 break
         assert "trial 0: complete" in "".join(seen)
         process.send_signal(signal.SIGINT)
-        stderr = process.communicate(timeout=60)[1]
+        process.wait(timeout=60)
+        reader.join(timeout=10)  # it owns stdout: communicate() would close it under the thread
+        stderr = process.stderr.read()
     finally:
         if process.poll() is None:
             process.kill()
