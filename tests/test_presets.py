@@ -72,3 +72,15 @@ def test_an_unknown_preset_is_one_line_naming_the_presets(tmp_path):
     result = run("train.py", "--preset", "fastest", cwd=tmp_path, check=False)
     assert_one_line_error(result, "'fastest' is not a preset", "thesis")
     assert not (tmp_path / "runs").exists()
+
+
+def test_rmsprop_alpha_over_an_adam_preset_is_refused_in_one_line(tmp_path):
+    result = run("train.py", "--preset", "fast-idqn", "--rmsprop-alpha", "0.9", cwd=tmp_path,
+                 check=False)  # fmt: skip
+    assert_one_line_error(result, "--rmsprop-alpha only applies to --optimizer rmsprop, not adam")
+    assert not (tmp_path / "runs").exists()
+    # the default alpha is what every Adam run records, so an Adam run is still valid
+    RunConfig(optimizer="adam").validate()
+    RunConfig(optimizer="adam", rmsprop_alpha=0.99).validate()
+    with pytest.raises(ConfigError, match="drop it or use --optimizer rmsprop"):
+        RunConfig(optimizer="adam", rmsprop_alpha=0.9).validate()

@@ -221,6 +221,11 @@ class RunConfig:
             )
         if self.device != "cpu" and not re.fullmatch(r"cuda(:\d+)?", self.device):
             raise ConfigError(f"--device {self.device!r} is not cpu, cuda or cuda:N")
+        if self.optimizer != "rmsprop" and self.rmsprop_alpha != DEFAULTS.rmsprop_alpha:
+            raise ConfigError(
+                f"--rmsprop-alpha only applies to --optimizer rmsprop, not {self.optimizer}: "
+                "drop it or use --optimizer rmsprop"
+            )
         if self.learning_starts < self.batch_size:
             raise ConfigError("--learning-starts must be at least --batch-size")
         if self.learning_starts > self.buffer_size:
