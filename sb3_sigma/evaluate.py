@@ -42,7 +42,7 @@ def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
     run = load_run(args.run_dir, max_memory=args.max_memory)
     problem, horizon = run.problem, run.config.horizon
     policy = run.greedy_policy()
-    optimum = known_optimum(problem, horizon)
+    optimum = known_optimum(problem, horizon, run.config.optimum)
     result = evaluate_policy(
         problem, policy, args.episodes, optimum, np.random.default_rng(args.seed)
     )

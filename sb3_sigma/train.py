@@ -85,7 +85,8 @@ def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
         print(
             f"{run.path}: final mean reward {result['mean_reward']:.3f} over "
             f"{result['final_episodes']} episodes, exact value {result['exact_value']:.4f}, "
-            f"optimal {result['optimal']}, equilibrium {result['equilibrium']}"
+            f"optimal {'unknown' if result['optimal'] is None else result['optimal']}, "
+            f"equilibrium {result['equilibrium']}"
         )
     if trainer.n_seeds > 1:
         print(batch_summary(trainer.folder.path, results))

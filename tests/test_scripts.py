@@ -98,6 +98,28 @@ def test_evaluate_reports_the_saved_policy(finished_run):
     assert "exact value:" in text and "equilibrium:" in text and "agent 1:" in text
 
 
+def test_an_optimum_given_where_none_is_computable_judges_the_runs(tmp_path):
+    # discounted Dec-Tiger has no published optimum, and at h = 4 it is too large to enumerate
+    flags = [*TINY, "--horizon", "4", "--discount", "0.9", "--learner", "idqn",
+             "--exploration", "individual-actions", "--seed", "2"]  # fmt: skip
+    printed = run("train.py", *flags, "--name", "unknown", cwd=tmp_path).stdout
+    assert "optimal unknown, equilibrium" in printed
+    run("train.py", *flags, "--name", "given", "--optimum", "-30.5", cwd=tmp_path)
+    unknown, given = (
+        json.loads((tmp_path / "runs" / name / "results.json").read_text())
+        for name in ("unknown", "given")
+    )
+    assert (unknown["optimum"], unknown["optimal"]) == (None, None)
+    assert given["exact_value"] == unknown["exact_value"]  # judged, not trained, differently
+    assert given["optimum"] == -30.5
+    assert given["optimal"] == (given["exact_value"] >= -30.5 - 1e-4)
+    payload = json.loads(run("evaluate.py", tmp_path / "runs" / "given", "--episodes", "100",
+                             "--json", cwd=tmp_path).stdout)  # fmt: skip
+    assert (payload["optimum"], payload["optimal"]) == (-30.5, given["optimal"])
+    text = run("evaluate.py", tmp_path / "runs" / "unknown", "--episodes", "100", cwd=tmp_path)
+    assert "optimal:      unknown" in text.stdout
+
+
 def test_existing_run_folder_is_never_overwritten(finished_run):
     cwd, run_dir, _ = finished_run
     before = tree_digest(run_dir)
@@ -160,6 +182,7 @@ def test_evaluate_rejects_missing_incomplete_and_mismatched_runs(finished_run, t
         (["--hidden-sizes", "0,-10,100"], "--hidden-sizes must be at least 0"),
         (["--batch-size", "ten"], "--batch-size: expects an integer"),
         (["--learner", "dqn"], "--learner 'dqn' is not one of idqn, sigma, sigma-delta"),
+        (["--optimum", "5"], "--optimum 5 disagrees with the optimum 5.190812 of dectiger"),
     ],
 )
 def test_train_rejects_impossible_flags(tmp_path, flags, fragment):

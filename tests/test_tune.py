@@ -15,6 +15,7 @@ import pytest
 from optuna.trial import TrialState
 
 from sb3_sigma.cli import build_parser
+from sb3_sigma.errors import ConfigError
 from sb3_sigma.experiments.tune import (
     NOT_IN_PRESET,
     PRESET_IDENTITY,
@@ -22,10 +23,11 @@ from sb3_sigma.experiments.tune import (
     effective_settings,
     open_study,
     prepare,
+    preset_settings,
     score_trial,
     search_space,
 )
-from sb3_sigma.learning.config import DEFAULTS
+from sb3_sigma.learning.config import DEFAULTS, RunConfig
 from sb3_sigma.learning.presets import load_preset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -255,3 +257,21 @@ def test_one_line_errors(tmp_path):
     other = run_tune(*flags, "--set", "learning_rate=0.01", cwd=tmp_path)
     assert_one_line_error(other, "other settings", "learning_rate", "use another --out")
     assert not (out / "trials").exists() and len(load(out).trials) == 0
+
+
+def test_a_problem_without_a_computable_optimum_is_tuned_with_a_given_one():
+    # discounted Dec-Tiger: no published optimum, and at h = 4 too large to enumerate
+    flags = ["tune", "--learner", "idqn", "--horizon", "4", "--set", "discount=0.9", "--trials",
+             "1", "--seeds-per-trial", "2", "--iterations", "300"]  # fmt: skip
+    with pytest.raises(ConfigError, match="unknown .* give it with --set optimum=V"):
+        prepare(build_parser().parse_args(flags))
+    setup = prepare(build_parser().parse_args([*flags, "--set", "optimum=-30.5"]))
+    assert setup.optimum == -30.5 and setup.base["optimum"] == -30.5
+    assert "optimum" in setup.fixed
+    with pytest.raises(ConfigError, match="--optimum 5 disagrees with the optimum 5.190812"):
+        prepare(build_parser().parse_args([*flags[:3], *flags[7:], "--set", "optimum=5"]))
+    # the optimum belongs to the problem, not to the settings a preset carries elsewhere
+    trial = optuna.trial.create_trial(
+        value=0.5, user_attrs={"config": RunConfig(**setup.base, seed=1000).to_dict()}
+    )
+    assert "optimum" not in preset_settings(trial) and "discount" not in preset_settings(trial)

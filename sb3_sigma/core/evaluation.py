@@ -7,7 +7,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..errors import EnumerationTooLarge
+from ..errors import ConfigError, EnumerationTooLarge
 from .policy import evaluate, evaluate_batch, is_equilibrium, is_equilibrium_batch
 from .problem import DecPOMDP
 from .problems import DECTIGER_OPTIMUM
@@ -30,15 +30,25 @@ def published_optimum(problem: DecPOMDP, horizon: int) -> float | None:
     return None
 
 
-def known_optimum(problem: DecPOMDP, horizon: int) -> float | None:
-    """The optimal value when it is published (built-in Dec-Tiger) or cheap to compute."""
-    published = published_optimum(problem, horizon)
-    if published is not None:
-        return published
-    try:
-        return solve(problem, horizon, max_policies=OPTIMUM_MAX_POLICIES).value
-    except EnumerationTooLarge:
-        return None
+def known_optimum(problem: DecPOMDP, horizon: int, given: float | None = None) -> float | None:
+    """The optimal value when it is published (built-in Dec-Tiger), cheap to compute, or given.
+
+    :param given: an optimal value known from elsewhere (``--optimum``), for a problem too large
+        to enumerate. Where the optimum is also published or computed, the two must agree.
+    :raises ConfigError: ``given`` disagrees with the published or computed optimum.
+    """
+    known = published_optimum(problem, horizon)
+    if known is None:
+        try:
+            known = solve(problem, horizon, max_policies=OPTIMUM_MAX_POLICIES).value
+        except EnumerationTooLarge:
+            known = None
+    if given is not None and known is not None and abs(given - known) > OPTIMAL_TOLERANCE:
+        raise ConfigError(
+            f"--optimum {given:g} disagrees with the optimum {known:.6f} of {problem.name} at "
+            f"horizon {horizon}; drop --optimum or correct it"
+        )
+    return given if known is None else known
 
 
 def evaluate_policy(

@@ -86,7 +86,8 @@ FLAG_KEYS = {
 }
 #: The settings of a trial that a preset leaves out (the run's problem and bookkeeping).
 NOT_IN_PRESET = (
-    "problem", "horizon", "discount", "seed", "log_dir", "name", "progress", "torch_threads",
+    "problem", "horizon", "discount", "optimum", "seed", "log_dir", "name", "progress",
+    "torch_threads",
 )  # fmt: skip
 #: What a preset always says, default or not: the learner it was tuned for, and its budget.
 PRESET_IDENTITY = ("learner", "exploration", "statistic", "iterations")
@@ -421,13 +422,13 @@ def prepare(args: argparse.Namespace, command: Sequence[str] | None = None) -> T
     }  # fmt: skip
     RunConfig(**settings).validate()
     problem = load_problem(problem_name, settings["discount"])
-    optimum = known_optimum(problem, args.horizon)
+    optimum = known_optimum(problem, args.horizon, settings["optimum"])
     if optimum is None:
         raise ConfigError(
             f"the optimal value of {problem.name} at horizon {args.horizon} is unknown (more "
             f"than {OPTIMUM_MAX_POLICIES} policies to enumerate) and tuning scores trials by it; "
-            f"tune a smaller --horizon (sb3-sigma solve {args.problem} --horizon H shows an "
-            "optimum)"
+            "give it with --set optimum=V, or tune a smaller --horizon (sb3-sigma solve "
+            f"{args.problem} --horizon H shows an optimum)"
         )
     out = Path(args.out) if args.out else default_out(problem_name, args.horizon, args.learner,
                                                        exploration)  # fmt: skip

@@ -100,6 +100,10 @@ class RunConfig:
                             "int", minimum=1)  # fmt: skip
     discount: float | None = _setting(None, "override the problem's discount", "float",
                                       above=0.0, maximum=1.0, optional=True)  # fmt: skip
+    optimum: float | None = _setting(None, "the problem's optimal value at --horizon, known from "
+                                     "elsewhere (default: published for Dec-Tiger, else "
+                                     "enumerated when that is cheap)", "float",
+                                     optional=True)  # fmt: skip
     learner: str = _setting("sigma-delta", "i-DQN, sigma-DQN or sigma-delta-DQN", "str",
                             choices=LEARNERS)  # fmt: skip
     exploration: str = _setting("sequenced", "exploration strategy", "str", choices=STRATEGIES)

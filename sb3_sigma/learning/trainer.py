@@ -115,7 +115,7 @@ class Trainer:
         # (it draws a start state), so that runs keep the numbers of the trainer that stepped it.
         self.env_rngs = [seeding.np_random(seed)[0] for seed in self.seeds]
         sample_rows_batch(np.broadcast_to(problem.b0, (K, problem.n_states)), self.env_rngs)
-        self.optimum = known_optimum(problem, h)
+        self.optimum = known_optimum(problem, h, config.optimum)
         self.iteration = 0
         self.force_ended_at: int | None = None if self.forced else 0
         self.force_reached: bool | None = None
