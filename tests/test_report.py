@@ -371,3 +371,23 @@ def test_export_then_regenerate_gives_the_same_tables(known_sweep, tmp_path, cap
     for f, data in before.items():  # an export of an export holds the same files
         if f != "sweep.json":
             assert (tmp_path / "second" / f).read_bytes() == data
+
+
+def test_a_resumed_runs_curves_keep_what_it_logged_after_resuming_quietly(tmp_path, caplog):
+    from torch.utils.tensorboard import SummaryWriter
+
+    # as the trainer does: a run logs to 4,000, is killed, resumes from its 2,000 checkpoint
+    # with purge_step=2001 and logs 3,000 and 4,000 again, differently
+    first = SummaryWriter(str(tmp_path / "tb"))
+    for step in (1000, 2000, 3000, 4000):
+        first.add_scalar("eval/exact_value", -float(step), step)
+    first.close()
+    resumed = SummaryWriter(str(tmp_path / "tb"), purge_step=2001)
+    for step in (3000, 4000):
+        resumed.add_scalar("eval/exact_value", float(step), step)
+    resumed.close()
+    with caplog.at_level("WARNING"):
+        steps, values = read_curves(tmp_path)["eval/exact_value"]
+    assert steps.tolist() == [1000, 2000, 3000, 4000]
+    assert values.tolist() == [-1000.0, -2000.0, 3000.0, 4000.0]
+    assert not caplog.records  # TensorBoard's purge warning is expected, so not shown

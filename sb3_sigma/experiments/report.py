@@ -35,6 +35,7 @@ import dataclasses
 import gzip
 import io
 import json
+import logging
 import math
 import shutil
 from collections.abc import Sequence
@@ -720,7 +721,15 @@ def read_curves(run_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         csv_file = Path(run_dir) / CURVE_FILE
         return read_curve_csv(csv_file) if csv_file.is_file() else {}
     events = EventAccumulator(str(tb), size_guidance={"scalars": 0})
-    events.Reload()
+    # A resumed run's writer purges what it logged after its checkpoint (``purge_step``), which
+    # TensorBoard announces with one warning per run: expected here, so not shown.
+    tb_logger = logging.getLogger("tensorboard")
+    level = tb_logger.level
+    tb_logger.setLevel(logging.ERROR)
+    try:
+        events.Reload()
+    finally:
+        tb_logger.setLevel(level)
     available = set(events.Tags().get("scalars", []))
     curves = {}
     for tag in CURVE_COLUMNS:
