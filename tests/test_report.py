@@ -4,6 +4,7 @@ import csv
 import json
 import math
 import struct
+import time
 from pathlib import Path
 
 import numpy as np
@@ -382,6 +383,7 @@ def test_a_resumed_runs_curves_keep_what_it_logged_after_resuming_quietly(tmp_pa
     for step in (1000, 2000, 3000, 4000):
         first.add_scalar("eval/exact_value", -float(step), step)
     first.close()
+    time.sleep(1.1)  # a later process: its event file is named, so read, after the first
     resumed = SummaryWriter(str(tmp_path / "tb"), purge_step=2001)
     for step in (3000, 4000):
         resumed.add_scalar("eval/exact_value", float(step), step)
