@@ -20,6 +20,7 @@ from sb3_sigma.experiments.tune import (
     NOT_IN_PRESET,
     PRESET_IDENTITY,
     SEARCH_SPACE,
+    STUDY_RECORD,
     effective_settings,
     open_study,
     prepare,
@@ -275,3 +276,40 @@ def test_a_problem_without_a_computable_optimum_is_tuned_with_a_given_one():
         value=0.5, user_attrs={"config": RunConfig(**setup.base, seed=1000).to_dict()}
     )
     assert "optimum" not in preset_settings(trial) and "discount" not in preset_settings(trial)
+
+
+def test_machines_sharing_a_study_may_keep_the_problem_file_in_different_places(tmp_path):
+    fixture = ROOT / "tests" / "fixtures" / "minimal.dpomdp"
+    storage = f"sqlite:///{tmp_path / 'shared.db'}"
+
+    def setup_on(machine: str, text: str):
+        folder = tmp_path / machine
+        folder.mkdir()
+        (folder / "minimal.dpomdp").write_text(text)
+        flags = [
+            "tune",
+            *TINY,
+            "--trials",
+            "1",
+            "--problem",
+            str(folder / "minimal.dpomdp"),
+            "--storage",
+            storage,
+            "--study-name",
+            "shared",
+            "--out",
+            str(folder / "out"),
+        ]
+        return prepare(build_parser().parse_args(flags))  # fmt: skip
+
+    first = setup_on("a", fixture.read_text())
+    open_study(first)
+    assert first.base["problem"].endswith("a/minimal.dpomdp")  # the trials read this machine's
+    open_study(setup_on("b", fixture.read_text()))  # the same file elsewhere: the same study
+    changed = setup_on("c", fixture.read_text().replace("10", "11"))
+    with pytest.raises(ConfigError, match="made with other settings .*problem"):
+        open_study(changed)
+    # a study recorded by absolute path (before this) still resumes from that path
+    legacy = optuna.load_study(study_name="shared", storage=storage)
+    legacy.set_user_attr(STUDY_RECORD, first.record(by_path=True))
+    open_study(first)

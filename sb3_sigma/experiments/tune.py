@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime as _dt
+import hashlib
 import json
 import multiprocessing
 import os
@@ -348,12 +349,29 @@ class TuneSetup:
     def trials_dir(self) -> Path:
         return Path(self.out) / TRIALS_DIR
 
-    def record(self) -> dict[str, Any]:
-        """What the study records of its command (:data:`STUDY_RECORD`); a rerun must match."""
+    def record(self, by_path: bool = False) -> dict[str, Any]:
+        """What the study records of its command (:data:`STUDY_RECORD`); a rerun must match.
+        A problem file is recorded by its name and content (:func:`problem_identity`), not its
+        path, so that machines sharing a study may keep the file in different places.
+
+        :param by_path: the record as studies made before that kept it: by absolute path.
+        """
+        problem = self.base["problem"]
+        settings = {**self.base, "problem": problem if by_path else problem_identity(problem)}
         return json.loads(json.dumps({
-            "settings": self.base, "seeds": seeds_label(self.seeds),
+            "settings": settings, "seeds": seeds_label(self.seeds),
             "iterations": self.iterations, "search_space": list(self.space),
         }))  # fmt: skip
+
+
+def problem_identity(problem: str) -> str:
+    """A built-in problem's name, or a problem file's name and the SHA-256 of its bytes."""
+    from ..core.problems import BUILT_IN
+
+    if problem in BUILT_IN:
+        return problem
+    digest = hashlib.sha256(Path(problem).read_bytes()).hexdigest()
+    return f"{Path(problem).name} sha256:{digest}"
 
 
 def parse_fixed(assignments: Sequence[str]) -> dict[str, Any]:
@@ -551,7 +569,7 @@ def open_study(setup: TuneSetup, worker: int = 0) -> optuna.Study:
                 f"{setup.trials_dir} holds the trials of another study; use another --out"
             )
         study.set_user_attr(STUDY_RECORD, record)
-    elif stored != record:
+    elif stored != record and stored != setup.record(by_path=True):
         differ = _differences(stored, record)
         raise ConfigError(
             f"{setup.out}: study {setup.study_name} was made with other settings (differs in "
