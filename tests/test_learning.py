@@ -1,10 +1,11 @@
 """Real learning: a fixed seed of sigma-delta-DQN finds the exact Dec-Tiger h=3 optimum.
 
-Two short budgets, neither the thesis's: an older hand-made one (fewer iterations, a larger step
-size and rewards scaled by 0.02), and the tuned ``fast`` preset of the README's quick start; each
-runs in about a minute. At the older budget few seeds reach the optimum and which ones depends
-on float rounding, so its test pins the dense first layers (``sparse_inputs="off"``), on which
-seed 0 does; the sparse path gives the dense numbers to float rounding (tests/test_sparse.py).
+Three short budgets, none the thesis's: an older hand-made one (fewer iterations, a larger step
+size and rewards scaled by 0.02), the tuned ``fast`` preset, and the tuned ``fast-oh`` preset of
+the README's quick start; each runs in at most about a minute. At the older budget few seeds
+reach the optimum and which ones depends on float rounding, so its test pins the dense first
+layers (``sparse_inputs="off"``), on which seed 0 does; the sparse path gives the dense numbers
+to float rounding (tests/test_sparse.py).
 """
 
 import pytest
@@ -30,12 +31,26 @@ def test_sigma_delta_dqn_reaches_the_exact_optimum(tmp_path):
 
 
 def test_the_fast_preset_reaches_the_exact_optimum_on_seed_3(tmp_path):
-    """``train.py --preset fast`` (the README's quick start) on seed 3, one of the 11 of seeds
+    """``train.py --preset fast`` on seed 3, one of the 11 of seeds
     0-49 that end optimal (experiments/results/presets): the same numbers alone as in the batch
     (its first layers of 16 units are dense)."""
     from sb3_sigma.learning.presets import load_preset
 
     settings = load_preset("fast").settings
+    config = RunConfig(**{**settings, "seed": 3, "progress": False, "final_eval_episodes": 100})
+    trainer = Trainer(config, tmp_path)
+    (result,) = trainer.train()
+    assert result["optimal"] and result["exact_value"] == pytest.approx(5.190812, abs=1e-6)
+    assert trainer.history[0][0]["exact_value"] < 0  # it did not start there
+
+
+def test_the_quick_start_preset_reaches_the_exact_optimum_on_seed_3(tmp_path):
+    """``train.py --preset fast-oh`` (the README's quick start) on seed 3, one of the 21 of seeds
+    0-49 that end optimal (experiments/results/presets): the same numbers alone as in the batch
+    (its inputs are narrow, so its first layers are dense)."""
+    from sb3_sigma.learning.presets import load_preset
+
+    settings = load_preset("fast-oh").settings
     config = RunConfig(**{**settings, "seed": 3, "progress": False, "final_eval_episodes": 100})
     trainer = Trainer(config, tmp_path)
     (result,) = trainer.train()
