@@ -313,3 +313,16 @@ def test_machines_sharing_a_study_may_keep_the_problem_file_in_different_places(
     legacy = optuna.load_study(study_name="shared", storage=storage)
     legacy.set_user_attr(STUDY_RECORD, first.record(by_path=True))
     open_study(first)
+
+
+def test_a_study_made_before_a_setting_existed_resumes_with_that_settings_default(tmp_path):
+    flags = ["tune", *TINY, "--trials", "1", "--out", str(tmp_path / "out")]
+    setup = prepare(build_parser().parse_args(flags))
+    study = open_study(setup)
+    old = setup.record()
+    del old["settings"]["optimum"]  # as recorded before --optimum existed
+    study.set_user_attr(STUDY_RECORD, old)
+    open_study(setup)  # resumes: the missing setting had its default
+    changed = prepare(build_parser().parse_args([*flags, "--set", "learning_rate=0.02"]))
+    with pytest.raises(ConfigError, match=r"differs in search_space, learning_rate\)"):
+        open_study(changed)  # a real difference is still refused; the filled-in one is not named

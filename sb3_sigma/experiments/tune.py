@@ -569,13 +569,24 @@ def open_study(setup: TuneSetup, worker: int = 0) -> optuna.Study:
                 f"{setup.trials_dir} holds the trials of another study; use another --out"
             )
         study.set_user_attr(STUDY_RECORD, record)
-    elif stored != record and stored != setup.record(by_path=True):
-        differ = _differences(stored, record)
+    elif _filled(stored, record) not in (record, setup.record(by_path=True)):
+        differ = _differences(_filled(stored, record), record)
         raise ConfigError(
             f"{setup.out}: study {setup.study_name} was made with other settings (differs in "
             f"{', '.join(differ)}); use another --out or the same flags"
         )
     return study
+
+
+def _filled(stored: dict, record: dict) -> dict:
+    """``stored`` with each setting it lacks and ``record`` has set to that setting's default:
+    a study made before a setting existed was made with its default."""
+    settings = stored.get("settings", {})
+    defaults = json.loads(json.dumps({
+        name: getattr(DEFAULTS, name) for name in record["settings"]
+        if name not in settings and name in SETTINGS
+    }))  # fmt: skip
+    return {**stored, "settings": {**defaults, **settings}}
 
 
 def _differences(stored: dict, record: dict) -> list[str]:
