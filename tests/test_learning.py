@@ -30,27 +30,23 @@ def test_sigma_delta_dqn_reaches_the_exact_optimum(tmp_path):
     assert trainer.history[0][0]["exact_value"] < 0  # it did not start there
 
 
-def test_the_fast_preset_reaches_the_exact_optimum_on_seed_3(tmp_path):
-    """``train.py --preset fast`` on seed 3, one of the 11 of seeds
-    0-49 that end optimal (experiments/results/presets): the same numbers alone as in the batch
-    (its first layers of 16 units are dense)."""
+@pytest.mark.parametrize(
+    "preset",
+    [
+        # seed 3 is one of the 11 of seeds 0-49 that end optimal (experiments/results/presets);
+        # its first layers of 16 units are dense
+        "fast",
+        # the README's quick start; seed 3 is one of its 21 of seeds 0-49 that end optimal; its
+        # inputs are narrow, so its first layers are dense
+        "fast-oh",
+    ],
+)
+def test_a_tuned_preset_reaches_the_exact_optimum_on_seed_3(tmp_path, preset):
+    """``train.py --preset PRESET`` on seed 3: the same numbers alone as in the batch of seeds
+    0-49, where it ends optimal."""
     from sb3_sigma.learning.presets import load_preset
 
-    settings = load_preset("fast").settings
-    config = RunConfig(**{**settings, "seed": 3, "progress": False, "final_eval_episodes": 100})
-    trainer = Trainer(config, tmp_path)
-    (result,) = trainer.train()
-    assert result["optimal"] and result["exact_value"] == pytest.approx(5.190812, abs=1e-6)
-    assert trainer.history[0][0]["exact_value"] < 0  # it did not start there
-
-
-def test_the_quick_start_preset_reaches_the_exact_optimum_on_seed_3(tmp_path):
-    """``train.py --preset fast-oh`` (the README's quick start) on seed 3, one of the 21 of seeds
-    0-49 that end optimal (experiments/results/presets): the same numbers alone as in the batch
-    (its inputs are narrow, so its first layers are dense)."""
-    from sb3_sigma.learning.presets import load_preset
-
-    settings = load_preset("fast-oh").settings
+    settings = load_preset(preset).settings
     config = RunConfig(**{**settings, "seed": 3, "progress": False, "final_eval_episodes": 100})
     trainer = Trainer(config, tmp_path)
     (result,) = trainer.train()
