@@ -569,8 +569,8 @@ def open_study(setup: TuneSetup, worker: int = 0) -> optuna.Study:
                 f"{setup.trials_dir} holds the trials of another study; use another --out"
             )
         study.set_user_attr(STUDY_RECORD, record)
-    elif _filled(stored, record) not in (record, setup.record(by_path=True)):
-        differ = _differences(_filled(stored, record), record)
+    elif (filled := _filled(stored, record)) not in (record, setup.record(by_path=True)):
+        differ = _differences(filled, record)
         raise ConfigError(
             f"{setup.out}: study {setup.study_name} was made with other settings (differs in "
             f"{', '.join(differ)}); use another --out or the same flags"
