@@ -197,6 +197,7 @@ def test_interrupted_study_resumes_and_writes_a_preset_train_py_runs(tmp_path):
     }  # fmt: skip
     assert preset.settings == expected
     assert preset.found["trials"] == 3 and preset.found["seeds"] == "1000-1001"
+    assert preset.found["storage"] == "sqlite:///tune/study.db"  # from the folder it ran in
     assert preset.found["objective"] == pytest.approx(best.value)
     assert preset.found["optimal"] == f"{best.user_attrs['score']['optimal']}/2"
     assert preset.found["command"].startswith("sb3-sigma tune --learner sigma-delta")

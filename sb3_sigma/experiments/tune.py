@@ -857,6 +857,17 @@ def hide_password(url: str) -> str:
     return re.sub(r"(://[^:/@]+:)[^@]+@", r"\1***@", url)
 
 
+def recorded_storage(url: str) -> str:
+    """The storage as the preset and the report record it: without its password, and a SQLite
+    file inside the current folder by its path from there (``sqlite:///tunes/fast/study.db``),
+    so that a preset shipped from a checkout names no folder of the machine that tuned it."""
+    if url.startswith("sqlite:///"):
+        path = Path(url.removeprefix("sqlite:///"))
+        if path.is_absolute() and path.is_relative_to(Path.cwd()):
+            return f"sqlite:///{path.relative_to(Path.cwd()).as_posix()}"
+    return hide_password(url)
+
+
 def tuned_trials(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
     """Complete trials of this tune (those with a ``"config"``), best first."""
     from optuna.trial import TrialState
@@ -897,7 +908,7 @@ def write_tuned_preset(study: optuna.Study, setup: TuneSetup, best: Any) -> Path
         "objective": float(best.value),
         "optimal": f"{score.get('optimal', 0)}/{len(setup.seeds)}",
         "trial": best.number,
-        "storage": hide_password(setup.storage),
+        "storage": recorded_storage(setup.storage),
         "study": setup.study_name,
     }
     path = Path(setup.out) / f"{setup.preset_name}.toml"
@@ -957,7 +968,7 @@ def report_lines(study: optuna.Study, setup: TuneSetup, notes: Sequence[str]) ->
         f"{counts[TrialState.WAITING]} waiting (--trials {setup.trials})",
         f"- wall time: {duration_text(sum(_seconds(t) for t in trials))} of trials, "
         f"{duration_text(span)} from the first start to the last end",
-        f"- storage `{hide_password(setup.storage)}`, study `{setup.study_name}`",
+        f"- storage `{recorded_storage(setup.storage)}`, study `{setup.study_name}`",
         "",
     ]
     if ranked and ranked[0].state == TrialState.COMPLETE:
