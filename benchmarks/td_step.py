@@ -54,7 +54,9 @@ class _Fixed:
     def sample(self, batch_size: int, env=None) -> ReplayBufferSamples:
         return self.samples
 
-    def sample_sparse(self, batch_size: int, max_fraction: float = 1.0) -> ReplayBufferSamples:
+    def sample_sparse(
+        self, batch_size: int, max_fraction: float = 1.0, **parts
+    ) -> ReplayBufferSamples:
         return self.samples
 
 
@@ -143,7 +145,7 @@ def benchmark_td_step(
                     buffer.memory.sparse_inputs(layout, slots),
                     buffer.memory.sparse_inputs(layout, slots),
                 )
-                touched = int(sparse.observations.valid.sum(dim=1).max())
+                touched = int(sparse.observations.all_valid.sum(dim=1).max())
             for mode in modes:
 
                 def learner(seed: int, n_inputs=n_inputs, hidden=hidden, n_seeds=n_seeds,

@@ -109,6 +109,8 @@ def assert_close_states(a: NextStepDQN, b: NextStepDQN, rtol=RTOL) -> None:
 
 
 def test_sparse_inputs_are_the_dense_inputs(memory, run):
+    """Each seed's touched columns, each once; the context (sigma and the earlier agents'
+    rules) held once per distinct context of the seed's minibatch, picked by its rows."""
     _, layouts = run
     slots = np.random.default_rng(1).integers(0, memory.size, (3, 50))
     for chain_ in layouts:
@@ -116,13 +118,20 @@ def test_sparse_inputs_are_the_dense_inputs(memory, run):
             sparse = memory.sparse_inputs(layout, slots)
             dense = th.from_numpy(memory.inputs(layout, slots))
             assert th.equal(sparse.dense(), dense)
-            for k in range(3):  # distinct columns, the touched ones first and in order
-                columns = sparse.columns[k]
+            for k in range(3):
+                columns = sparse.all_columns[k]
                 assert len(set(columns.tolist())) == len(columns)
                 touched = th.nonzero(dense[k].abs().sum(0)).squeeze(1)
-                assert th.equal(columns[sparse.valid[k]], touched)
-    layout = layouts[1][2]  # 2,710 inputs: the minibatch touches few of them
-    assert memory.sparse_inputs(layout, slots).columns.shape[1] < layout.input_size / 4
+                assert th.equal(columns[sparse.all_valid[k]].sort().values, touched)
+                context = slice(layout.history_width, layout.input_size)
+                n_distinct = len(th.unique(dense[k][:, context], dim=0))
+                assert int(sparse.pick[k].max()) + 1 == n_distinct
+                contexts = sparse.shared.dense()[k, :n_distinct, context]
+                assert len(th.unique(contexts, dim=0)) == n_distinct
+    layout = layouts[1][2]  # 2,710 inputs: the minibatch touches few of them, in few contexts
+    sparse = memory.sparse_inputs(layout, slots)
+    assert sparse.all_columns.shape[1] < layout.input_size / 4
+    assert sparse.shared.values.shape[2] < 50 / 2
 
 
 @pytest.mark.parametrize("hidden", [0, 16])
@@ -270,7 +279,8 @@ def test_save_and_load_round_trip_on_the_sparse_path(run, tmp_path):
     stock_state = stock.policy.optimizer.state_dict()["state"]
     for index, entry in dense.policy.optimizer.state_dict()["state"].items():
         v = entry["square_avg"][0]
-        th.testing.assert_close(stock_state[index]["square_avg"], v, rtol=RTOL, atol=0)
+        atol = RTOL * float(v.abs().max())  # as assert_close_states: rounding near zero
+        th.testing.assert_close(stock_state[index]["square_avg"], v, rtol=RTOL, atol=atol)
     loaded = NextStepDQN.load(tmp_path / "tail.zip", device="cpu", sparse_inputs="on")
     assert loaded.uses_sparse_inputs and isinstance(loaded.policy.optimizer, LazyRMSprop)
     loaded.replay_buffer = tail.replay_buffer

@@ -191,7 +191,7 @@ class NextStepDQN(DQN):
         saving: load its zip with :meth:`load` to train or plan with it.)"""
         network = self.q_net_target if target else self.q_net
         if isinstance(observations, SparseInputs):
-            return network.sparse_forward(observations.columns, observations.values)
+            return network.sparse_forward(observations)
         return network(observations)
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
@@ -240,9 +240,9 @@ class NextStepDQN(DQN):
                     target = batch.rewards + (1 - batch.dones) * self.gamma * next_q[..., None]
             columns = None
             if isinstance(batch.observations, SparseInputs):
-                columns, values = batch.observations.columns, batch.observations.values
+                columns = batch.observations.all_columns
                 weight = self.q_net.first_columns(columns).requires_grad_()
-                q_all = self.q_net.sparse_forward(columns, values, weight)
+                q_all = self.q_net.sparse_forward(batch.observations, weight)
             else:
                 q_all = self.q_values(batch.observations)
             q = th.gather(q_all, dim=2, index=batch.actions.long())
@@ -279,7 +279,7 @@ class NextStepDQN(DQN):
         to :class:`LazyRMSprop`, else scattered into a dense gradient."""
         optimizer = self.policy.optimizer
         if isinstance(optimizer, LazyRMSprop):
-            optimizer.set_column_grad(parameter, columns, grad, inputs.valid)
+            optimizer.set_column_grad(parameter, columns, grad, inputs.all_valid)
         else:
             dense = th.zeros_like(parameter)
             dense.scatter_(2, columns.unsqueeze(1).expand_as(grad), grad)
@@ -437,7 +437,8 @@ SPARSE_MODES = ("auto", "on", "off")
 #: ``"auto"`` takes the sparse path from this many inputs and first-layer units on. Measured
 #: (benchmarks/td_step.py, one CPU thread, minibatch building included): at 2,602 inputs the
 #: sparse path with the lazy RMSprop is 2-4 times faster with 100 hidden units, and no faster
-#: for a linear network (3 units), where building the sparse minibatch costs what it saves.
+#: in whole runs for a linear network (3 units), where building the sparse minibatch costs what
+#: it saves.
 SPARSE_MIN_INPUTS, SPARSE_MIN_HIDDEN = 256, 32
 #: A minibatch touching more than this fraction of a learner's input columns is taken dense.
 SPARSE_MAX_FRACTION = 0.5

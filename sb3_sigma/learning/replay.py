@@ -40,23 +40,52 @@ class SparseInputs:
     numbers of columns, so each row of ``columns`` is padded to the longest with columns that seed
     does not touch (``valid`` false, values zero).
 
+    The rows of a minibatch share few distinct contexts (sigma_t and the earlier agents' rules),
+    so the context columns are held once per distinct context: ``shared``, whose ``values`` are
+    ``[K, M', D]`` for the D distinct contexts of the seed with most, and ``pick[k, b]``, which
+    of them row b has. The first layer then multiplies each context once, not once per row (as
+    planning does, :meth:`NextStepDQN.history_q_values`).
+
     :param columns: ``int64 [K, M]``.
     :param values: ``float32 [K, M, B]``.
     :param valid: ``bool [K, M]``.
     :param n_features: the dense input size.
+    :param shared: the distinct contexts (``None``: the inputs have no context part).
+    :param pick: ``int64 [K, B]``, each row's distinct context (with ``shared``).
     """
 
     columns: th.Tensor
     values: th.Tensor
     valid: th.Tensor
     n_features: int
+    shared: SparseInputs | None = None
+    pick: th.Tensor | None = None
+
+    @property
+    def all_columns(self) -> th.Tensor:
+        """The columns of the rows' own part, then those of the shared part, ``int64 [K, M +
+        M']`` (distinct per seed)."""
+        if self.shared is None:
+            return self.columns
+        return th.cat([self.columns, self.shared.columns], dim=1)
+
+    @property
+    def all_valid(self) -> th.Tensor:
+        """``valid`` of :attr:`all_columns`."""
+        if self.shared is None:
+            return self.valid
+        return th.cat([self.valid, self.shared.valid], dim=1)
 
     def dense(self) -> th.Tensor:
         """The dense inputs, ``float32 [K, B, n_features]``."""
         K, M, B = self.values.shape
         out = th.zeros(K, self.n_features, B, dtype=self.values.dtype)
         out.scatter_(1, self.columns.unsqueeze(2).expand(K, M, B), self.values)
-        return out.transpose(1, 2).contiguous()
+        out = out.transpose(1, 2)
+        if self.shared is not None:
+            contexts = self.shared.dense()  # [K, D, n]
+            out = out + contexts.gather(1, self.pick.unsqueeze(2).expand(-1, -1, self.n_features))
+        return out.contiguous()
 
 
 class ContextColumn:
@@ -305,7 +334,9 @@ class EpisodeMemory:
         self, layout: InputLayout, slots: np.ndarray, max_fraction: float = 1.0
     ) -> SparseInputs | None:
         """The inputs of :meth:`inputs` as each seed's non-zero columns (:class:`SparseInputs`),
-        built from the stored sparse rows without forming the dense ``[K, B, input_size]``.
+        built from the stored sparse rows without forming the dense ``[K, B, input_size]``: the
+        history columns per row, the context (sigma_t, the earlier agents' rules) once per
+        distinct context of each seed.
 
         :param layout: the input layout of (agent, t).
         :param slots: ``[K, B]``, one row of slots per seed.
@@ -318,37 +349,40 @@ class EpisodeMemory:
         histories = _flat(self.histories)[ring, layout.agent, layout.t]
         table = layout.history_table[histories]
         at, index = np.nonzero(table)
-        parts = [(at, index, table[at, index])]
-        for size, columns, offset in (
-            (layout.sigma_size, self.sigmas, layout.history_width),
-            (layout.rule_size, self.rules, layout.history_width + layout.sigma_size),
-        ):
-            if size:
-                at, index, values = columns[layout.t].nonzeros(ring, size)
-                parts.append((at, index + offset, values))
-        at, index, values = (np.concatenate(arrays) for arrays in zip(*parts, strict=True))
-        seed = at // B
-        key = seed * n + index  # flat indices into [K, n]
-        touched = np.zeros(K * n, dtype=bool)
-        touched[key] = True
-        touched = touched.reshape(K, n)
-        counts = touched.sum(axis=1)
-        width = max(int(counts.max()), 1)
-        if width > max_fraction * n:
-            return None
-        # Seed k's touched columns go first (in order), then its untouched ones as padding.
-        rank = np.cumsum(touched, axis=1)
-        position = np.where(touched, rank - 1, counts[:, None] + np.arange(n) - rank)
-        ks, cs = np.nonzero(position < width)
-        column_of = np.empty((K, width), dtype=np.int64)
-        column_of[ks, position[ks, cs]] = cs
-        compact = np.zeros(K * width * B, dtype=np.float32)
-        compact[(seed * width + position.ravel()[key]) * B + (at - seed * B)] = values
-        compact = compact.reshape(K, width, B)
-        valid = np.arange(width) < counts[:, None]
-        return SparseInputs(
-            th.from_numpy(column_of), th.from_numpy(compact), th.from_numpy(valid), n
-        )
+        own = np.zeros(n, dtype=bool)
+        own[: layout.history_width] = True
+        inputs = _compact(at, index, table[at, index], K, B, own)
+        contexts = [
+            (columns[layout.t], part.start, size)
+            for columns, part, size in (
+                (self.sigmas, layout.sigma_columns, layout.sigma_size),
+                (self.rules, layout.rule_columns, layout.rule_size),
+            )
+            if size
+        ]
+        if not contexts:
+            return _within(inputs, max_fraction, n)
+        # Each seed's distinct contexts: its distinct (stored sigma, stored rules) pairs
+        code = np.repeat(np.arange(K), B)
+        for column, _, _ in contexts:
+            stored, entry = np.unique(column.slot_entry[ring], return_inverse=True)
+            code = code * len(stored) + entry.reshape(-1)
+        distinct, first, inverse = np.unique(code, return_index=True, return_inverse=True)
+        seed_of = first // B
+        counts = np.bincount(seed_of, minlength=K)
+        n_distinct = int(counts.max())
+        rank = np.arange(len(distinct)) - (np.cumsum(counts) - counts)[seed_of]
+        parts = []
+        for column, start, size in contexts:
+            at, index, values = column.nonzeros(ring[first], size)
+            parts.append((seed_of[at] * n_distinct + rank[at], index + start, values))
+        triples = (np.concatenate(arrays) for arrays in zip(*parts, strict=True))
+        shared = _compact(*triples, K, n_distinct, ~own)
+        pick = th.from_numpy(rank[inverse.reshape(-1)].reshape(K, B))
+        return _within(
+            SparseInputs(inputs.columns, inputs.values, inputs.valid, n, shared, pick),
+            max_fraction, n,
+        )  # fmt: skip
 
     @property
     def nbytes(self) -> int:
@@ -489,6 +523,50 @@ class LearnerReplayBuffer(BaseBuffer):
     def load_state_dict(self, state: dict) -> None:
         for rng, saved in zip(self.rngs, state["rngs"], strict=True):
             rng.bit_generator.state = saved
+
+
+def _compact(
+    at: np.ndarray, index: np.ndarray, values: np.ndarray, K: int, rows: int, allowed: np.ndarray
+) -> SparseInputs:
+    """The entries ``(row, column, value)`` of ``K x rows`` rows (row ``k * rows + r`` is row r
+    of seed k) as :class:`SparseInputs`: each seed's touched columns first, in order, then its
+    first untouched columns among ``allowed`` (``bool [n]``) as padding."""
+    pool = np.flatnonzero(allowed)
+    n_pool = len(pool)
+    local = np.cumsum(allowed) - 1  # column -> position among the allowed columns
+    seed = at // rows
+    key = seed * n_pool + local[index]  # flat indices into [K, n_pool]
+    touched = np.zeros(K * n_pool, dtype=bool)
+    touched[key] = True
+    keys = np.flatnonzero(touched)  # seed-major, ascending
+    owner = keys // n_pool
+    counts = np.bincount(owner, minlength=K)
+    width = max(int(counts.max()), min(n_pool, 1))  # no columns only where none is allowed
+    rank = np.arange(len(keys)) - (np.cumsum(counts) - counts)[owner]
+    column_of = np.empty((K, width), dtype=np.int64)
+    column_of[owner, rank] = pool[keys - owner * n_pool]
+    short = np.flatnonzero(counts < width)
+    if len(short):  # padding: among a seed's first `width` columns, enough are untouched
+        free = ~touched.reshape(K, n_pool)[short, :width]
+        order = np.cumsum(free, axis=1) - 1
+        ks, cs = np.nonzero(free & (order < (width - counts[short])[:, None]))
+        column_of[short[ks], counts[short[ks]] + order[ks, cs]] = pool[cs]
+    position = np.empty(K * n_pool, dtype=np.int64)
+    position[keys] = rank
+    compact = np.zeros(K * width * rows, dtype=np.float32)
+    compact[(seed * width + position[key]) * rows + (at - seed * rows)] = values
+    valid = np.arange(width) < counts[:, None]
+    return SparseInputs(
+        th.from_numpy(column_of), th.from_numpy(compact.reshape(K, width, rows)),
+        th.from_numpy(valid), len(allowed),
+    )  # fmt: skip
+
+
+def _within(inputs: SparseInputs, max_fraction: float, n: int) -> SparseInputs | None:
+    """``inputs``, or ``None`` when some seed touches more than ``max_fraction`` of the ``n``
+    columns."""
+    touched = inputs.all_valid.sum(dim=1)
+    return None if int(touched.max()) > max_fraction * n else inputs
 
 
 def _flat(array: np.ndarray) -> np.ndarray:

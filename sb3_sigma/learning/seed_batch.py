@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch as th
 from gymnasium import spaces
@@ -39,6 +39,9 @@ from stable_baselines3.dqn.policies import DQNPolicy
 from torch import nn
 
 from .config import WEIGHT_INITS
+
+if TYPE_CHECKING:
+    from .replay import SparseInputs
 
 
 class BatchedLinear(nn.Module):
@@ -176,21 +179,23 @@ class SeedBatchedQNetwork(BasePolicy):
         picked = transposed.view(-1, n_out).index_select(0, rows)  # column-major: one row each
         return picked.view(K, -1, n_out).transpose(1, 2)
 
-    def sparse_forward(
-        self, columns: th.Tensor, values: th.Tensor, weight: th.Tensor | None = None
-    ) -> th.Tensor:
-        """Q-values ``[K, B, A]`` of inputs that are zero outside each seed's ``columns``: the
-        dense network's, with the first layer multiplying only those columns
-        (:class:`~sb3_sigma.learning.replay.SparseInputs`).
+    def sparse_forward(self, inputs: SparseInputs, weight: th.Tensor | None = None) -> th.Tensor:
+        """Q-values ``[K, B, A]`` of :class:`~sb3_sigma.learning.replay.SparseInputs`: the dense
+        network's, with the first layer multiplying only each seed's touched columns, and each
+        distinct shared context once.
 
-        :param columns: ``int64 [K, M]``, distinct per seed.
-        :param values: the inputs in those columns, feature-major, ``[K, M, B]``.
-        :param weight: the first layer's weight on ``columns`` (:meth:`first_columns`); pass a
-            leaf that requires grad to get the weight's gradient on those columns only.
+        :param inputs: the minibatch.
+        :param weight: the first layer's weight on ``inputs.all_columns`` (:meth:`first_columns`);
+            pass a leaf that requires grad to get the weight's gradient on those columns only.
         """
         if weight is None:
-            weight = self.first_columns(columns)
-        hidden = th.baddbmm(self.layers[0].bias.unsqueeze(2), weight, values)
+            weight = self.first_columns(inputs.all_columns)
+        own = inputs.columns.shape[1]
+        hidden = th.baddbmm(self.layers[0].bias.unsqueeze(2), weight[:, :, :own], inputs.values)
+        if inputs.shared is not None:
+            contexts = th.bmm(weight[:, :, own:], inputs.shared.values)  # [K, out, D]
+            picks = inputs.pick.unsqueeze(1).expand(-1, hidden.shape[1], -1)
+            hidden = hidden + contexts.gather(2, picks)
         return self.column_forward(hidden, 1).transpose(1, 2)
 
     def history_q_values(
