@@ -1,6 +1,7 @@
 """``sb3-sigma sweep`` end to end on tiny budgets: interrupt and resume, a failing run, Dask."""
 
 import fcntl
+import io
 import json
 import os
 import shutil
@@ -17,6 +18,8 @@ from sb3_sigma.errors import ConfigError, SweepError
 from sb3_sigma.experiments.experiment import load_experiment, parse_assignments
 from sb3_sigma.experiments.sweep import (
     Progress,
+    Running,
+    _progress_counts,
     check_consistent,
     execute_batch,
     lock_path,
@@ -24,6 +27,7 @@ from sb3_sigma.experiments.sweep import (
     plan_sweep,
 )
 from sb3_sigma.learning.config import to_arguments
+from sb3_sigma.learning.runs import RunFolder
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = ROOT / "experiments"
@@ -182,10 +186,40 @@ def test_progress_line_counts_and_eta():
 
     sink = Sink()
     progress = Progress("x", total=6, parallel=2, stream=sink)
-    progress.show(0, [1.0], 0)
+    progress.show(0, [Running(1.0)], 0)
     assert "0/6 done, 1 running, 0 failed, 5 pending" in sink.text and "ETA ?" in sink.text
+    assert progress.eta_seconds(pending=5, running=[Running(1.0, left=9.0)]) == pytest.approx(
+        (5 * 10 + 9) / 2
+    )  # before any run finished: the running process's speed projects 10 s a run
     progress.durations = [10.0, 10.0]
-    assert progress.eta_seconds(pending=2, running_ages=[4.0]) == pytest.approx((20 + 6) / 2)
+    assert progress.eta_seconds(pending=2, running=[Running(4.0)]) == pytest.approx((20 + 6) / 2)
+    assert progress.eta_seconds(pending=2, running=[Running(4.0, 1.0)]) == pytest.approx(21 / 2)
+
+
+def test_progress_reads_how_far_the_running_processes_are(tmp_path):
+    """A running batch's ``progress.json`` gives its runs the time they have left (at its
+    speed, shared among its runs) and the line the iterations reached."""
+    folder = RunFolder(tmp_path / "a-seeds0-1")
+    folder.path.mkdir()
+    folder.write_progress(250, 1000, 50.0)  # 750 iterations left at 50 per second: 15 s
+
+    class Manifest:
+        def counts(self, names):
+            return {"finished": 1}
+
+    stream = io.StringIO()
+    progress = Progress("x", total=3, parallel=1, stream=stream)
+    started = time.time() - 10.0
+    starts = {name: (started, 2, folder.path) for name in ("a-s0", "a-s1")}
+    done, running, failed, iterations = _progress_counts(
+        Manifest(), ["a-s0", "a-s1", "b-s0"], starts, progress
+    )
+    assert (done, failed, iterations) == (1, 0, (250, 1000))
+    assert [run.left for run in running] == pytest.approx([7.5, 7.5])
+    assert [run.age for run in running] == pytest.approx([5.0, 5.0], abs=0.5)
+    progress.show(done, running, failed, iterations)
+    assert "iterations 250/1,000" in stream.getvalue()
+    assert progress.eta_seconds(0, running) == pytest.approx(15.0)
 
 
 # --- bad input: one line, exit 2 ----------------------------------------------------------------

@@ -305,3 +305,17 @@ def test_new_options_resume_bit_for_bit(tmp_path):
         for a, b in zip(chain_a, chain_b, strict=True):
             for x, y in zip(a.policy.parameters(), b.policy.parameters(), strict=True):
                 assert th.equal(x, y)
+
+
+def test_training_reports_its_progress_at_every_evaluation(tmp_path):
+    """``progress.json`` in the folder that trains (a batch's folder for a batch): the iteration
+    reached, the iterations in all and the recent speed, which a sweep's ETA reads."""
+    seen = []
+    trainer = Trainer.create(small(log_dir=str(tmp_path), name="b"), ["t"], seeds=[0, 1])
+    trainer.train(on_evaluation=lambda t, _: seen.append(t.folder.read_progress()))
+    assert [record["iteration"] for record in seen] == [20, 40]
+    assert {record["total"] for record in seen} == {40}
+    assert all(record["iterations_per_second"] > 0 for record in seen)
+    assert trainer.folder.path.name == "b-seeds0-1"
+    assert not (tmp_path / "b-s0" / "progress.json").exists()  # the batch's folder has it
+    assert trainer.folder.read_progress() is None  # and a finished run none

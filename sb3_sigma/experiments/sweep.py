@@ -707,7 +707,8 @@ def check_consistent(plan: SweepPlan) -> None:
 
 
 class Progress:
-    """One status line: done / running / failed / pending, elapsed and ETA.
+    """One status line: done / running / failed / pending, elapsed and ETA, and how far the
+    running processes are (their ``progress.json``).
 
     On a terminal the line is redrawn in place; otherwise a line is printed when the counts
     change and at most every ``interval`` seconds.
@@ -720,23 +721,54 @@ class Progress:
         self.start = time.time()
         self.durations: list[float] = []
         self.last_line, self.last_time = "", 0.0
+        self._records: dict[Path, tuple[int, dict | None]] = {}
 
-    def eta_seconds(self, pending: int, running_ages: Sequence[float]) -> float | None:
-        if not self.durations:
+    def eta_seconds(self, pending: int, running: Sequence[Running]) -> float | None:
+        """Seconds until every run is done: finished runs' mean duration for the pending ones
+        (before any finished, what the running processes' speed projects), and for each
+        running run what its process's speed leaves (else the mean less its age)."""
+        projected = [run.age + run.left for run in running if run.left is not None]
+        if self.durations:
+            mean = sum(self.durations) / len(self.durations)
+        elif projected:
+            mean = sorted(projected)[len(projected) // 2]
+        else:
             return None
-        mean = sum(self.durations) / len(self.durations)
-        remaining = pending * mean + sum(max(mean - age, 0.0) for age in running_ages)
+        remaining = pending * mean + sum(
+            max(mean - run.age, 0.0) if run.left is None else run.left for run in running
+        )
         return remaining / self.parallel
 
-    def show(self, done: int, running_ages: Sequence[float], failed: int, force: bool = False):
-        pending = self.total - done - failed - len(running_ages)
-        eta = self.eta_seconds(pending, running_ages)
+    def record(self, folder: Path) -> dict | None:
+        """A running process's ``progress.json``, read again only when it changed."""
+        path = RunFolder(folder).progress
+        try:
+            stamp = path.stat().st_mtime_ns
+        except OSError:
+            return None
+        if folder not in self._records or self._records[folder][0] != stamp:
+            self._records[folder] = (stamp, RunFolder(folder).read_progress())
+        return self._records[folder][1]
+
+    def show(
+        self, done: int, running: Sequence[Running], failed: int,
+        iterations: tuple[int, int] | None = None, force: bool = False,
+    ) -> None:  # fmt: skip
+        """Print the line.
+
+        :param iterations: iterations reached and in all, over the running processes that
+            report them.
+        """
+        pending = self.total - done - failed - len(running)
+        eta = self.eta_seconds(pending, running)
         line = (
-            f"{self.label}: {done}/{self.total} done, {len(running_ages)} running, "
+            f"{self.label}: {done}/{self.total} done, {len(running)} running, "
             f"{failed} failed, {pending} pending | elapsed "
             f"{duration_text(time.time() - self.start)}"
             f" | ETA {'?' if eta is None else duration_text(eta)}"
         )
+        if iterations is not None:
+            line += f" | iterations {iterations[0]:,}/{iterations[1]:,}"
         counts = line.split(" | ")[0]
         now = time.time()
         if self.tty:
@@ -747,6 +779,15 @@ class Progress:
             self.stream.write(line + "\n")
             self.last_line, self.last_time = counts, now
         self.stream.flush()
+
+
+@dataclass(frozen=True)
+class Running:
+    """A running run, as a share of its process (a process of K runs does K runs' work in its
+    wall time): its age and, when its process reports its speed, the seconds it has left."""
+
+    age: float
+    left: float | None = None
 
 
 # --- engines ----------------------------------------------------------------------------------
@@ -936,25 +977,39 @@ def _stopped(outcome: RunOutcome, spec: RunSpec, manifest: Manifest) -> None:
 
 
 def _progress_counts(
-    manifest: Manifest, names: Sequence[str], starts: dict[str, tuple[float, int]]
-):
-    """Runs done, the ages of the running ones and runs failed, for :meth:`Progress.show`.
+    manifest: Manifest,
+    names: Sequence[str],
+    starts: dict[str, tuple[float, int, Path]],
+    progress: Progress,
+) -> tuple[int, list[Running], int, tuple[int, int] | None]:
+    """Runs done, the running ones, runs failed and the iterations reached and in all of the
+    running processes that report them, for :meth:`Progress.show`.
 
-    :param starts: per running run, when its process started and how many runs it trains; its
-        age counts as a share of that process (a run's part of the process's wall time).
+    :param starts: per running run, when its process started, how many runs it trains and its
+        folder (whose ``progress.json`` tells how far it is).
     """
     counts = manifest.counts(names)
     done = counts.get("finished", 0)
     failed = counts.get("failed", 0) + counts.get("busy", 0)
     now = time.time()
-    ages = [(now - started) / size for started, size in list(starts.values())]
-    return done, ages, failed
+    running, reached, total = [], 0, 0
+    processes = {folder: (started, size) for started, size, folder in list(starts.values())}
+    for folder, (started, size) in processes.items():
+        record = progress.record(folder)
+        left = None
+        if record is not None:
+            reached, total = reached + record["iteration"], total + record["total"]
+            if record["iterations_per_second"] > 0:
+                left = (record["total"] - record["iteration"]) / record["iterations_per_second"]
+        for _ in range(size):
+            running.append(Running((now - started) / size, None if left is None else left / size))
+    return done, running, failed, ((reached, total) if total else None)
 
 
-def _mark_running(batch: BatchSpec, starts: dict[str, tuple[float, int]], manifest) -> None:
+def _mark_running(batch: BatchSpec, starts: dict[str, tuple[float, int, Path]], manifest) -> None:
     started = time.time()
     for spec in batch.runs:
-        starts[spec.name] = (started, len(batch.runs))
+        starts[spec.name] = (started, len(batch.runs), batch.folder)
         manifest.set(spec.name, status="running")
 
 
@@ -966,7 +1021,7 @@ def _run_local(
     progress: Progress,
 ) -> None:
     stop = threading.Event()
-    starts: dict[str, tuple[float, int]] = {}
+    starts: dict[str, tuple[float, int, Path]] = {}
     names = [spec.name for batch in batches for spec in batch.runs]
     for name in names:
         manifest.set(name, status="pending")
@@ -993,9 +1048,9 @@ def _run_local(
                     waiting.discard(future)
                     for outcome in future.result():
                         _account(outcome, manifest, summary, progress)
-                progress.show(*_progress_counts(manifest, names, starts))
+                progress.show(*_progress_counts(manifest, names, starts, progress))
                 time.sleep(0.25)
-            progress.show(*_progress_counts(manifest, names, starts), force=True)
+            progress.show(*_progress_counts(manifest, names, starts, progress), force=True)
     except (KeyboardInterrupt, Interrupted):
         summary.interrupted = True
         stop.set()
@@ -1064,7 +1119,7 @@ def _run_dask(
             for batch in batches
         }  # fmt: skip
         keys = {future.key: batch for future, batch in futures.items()}
-        starts: dict[str, tuple[float, int]] = {}
+        starts: dict[str, tuple[float, int, Path]] = {}
         waiting = set(futures)
         try:
             with _interruptible():
@@ -1075,9 +1130,9 @@ def _run_dask(
                             starts.pop(outcome.name, None)
                             _account(outcome, manifest, summary, progress)
                     _dask_running(client, keys, starts, manifest)
-                    progress.show(*_progress_counts(manifest, names, starts))
+                    progress.show(*_progress_counts(manifest, names, starts, progress))
                     time.sleep(0.5)
-                progress.show(*_progress_counts(manifest, names, starts), force=True)
+                progress.show(*_progress_counts(manifest, names, starts, progress), force=True)
         except (KeyboardInterrupt, Interrupted):
             summary.interrupted = True
             progress.stream.write("\nstopping: ending the running runs (rerun to continue)\n")
@@ -1111,7 +1166,7 @@ def _dask_outcomes(future: Any, batch: BatchSpec) -> list[RunOutcome]:
 
 
 def _dask_running(
-    client: Any, keys: dict, starts: dict[str, tuple[float, int]], manifest: Manifest
+    client: Any, keys: dict, starts: dict[str, tuple[float, int, Path]], manifest: Manifest
 ) -> None:
     """Mark the runs of the processes the scheduler has handed to a worker as running."""
     try:

@@ -2,11 +2,13 @@
 
 A run folder holds ``config.json`` (the settings), ``command.txt`` (the command line), ``tb/``
 (TensorBoard events), ``models/agent{i}_t{t}.zip`` (one standard SB3 zip per learner),
-``checkpoint.pt`` (when checkpoints are on), ``results.json`` (the final evaluation, or the
-``"diverged"`` status) and, for runs of a sweep, ``sweep_run.json``. A run trained in a batch
+``checkpoint.pt`` (when checkpoints are on), ``progress.json`` (while it trains: how far, rewritten
+at every evaluation), ``results.json`` (the final evaluation, or the ``"diverged"`` status) and, for
+runs of a sweep, ``sweep_run.json``. A run trained in a batch
 of seeds (``train.py --seeds``) has no checkpoint of its own but a ``batch.json`` naming its
 batch folder, which holds the batch's ``config.json`` (of its first seed), ``command.txt``,
-``checkpoint.pt`` and a ``batch.json`` listing the seeds and their run folders.
+``checkpoint.pt``, ``progress.json`` and a ``batch.json`` listing the seeds and their run
+folders.
 :class:`RunFolder` is the one place that knows these names; files are replaced atomically, so a
 killed process never leaves half a file. Loading a run's learners is
 :func:`sb3_sigma.learning.learners.load_run`.
@@ -78,6 +80,12 @@ class RunFolder:
         return self.path / "batch.json"
 
     @property
+    def progress(self) -> Path:
+        """``progress.json``: the iteration reached, the iterations in all and the recent speed
+        (what a sweep's ETA reads)."""
+        return self.path / "progress.json"
+
+    @property
     def sweep_record(self) -> Path:
         """What a sweep records about the run (written by the sweep, read by reports)."""
         return self.path / "sweep_run.json"
@@ -117,6 +125,22 @@ class RunFolder:
                 partial = final.with_name(final.stem + ".partial.zip")
                 learner.save_seed(k, partial)
                 os.replace(partial, final)
+
+    def write_progress(self, iteration: int, total: int, iterations_per_second: float) -> None:
+        record = {
+            "iteration": iteration,
+            "total": total,
+            "iterations_per_second": iterations_per_second,
+        }
+        atomic_write_text(self.progress, json.dumps(record) + "\n")
+
+    def read_progress(self) -> dict | None:
+        """``progress.json``, or ``None`` when there is none (or it cannot be read)."""
+        try:
+            record = json.loads(self.progress.read_text())
+            return {key: record[key] for key in ("iteration", "total", "iterations_per_second")}
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
 
     def write_batch_record(self, record: dict) -> None:
         atomic_write_text(self.batch_record, json.dumps(record, indent=2) + "\n")

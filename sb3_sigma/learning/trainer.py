@@ -366,6 +366,7 @@ class Trainer:
                     speed = (self.iteration - tick_iteration) / max(now - tick, 1e-9)
                     tick, tick_iteration = now, self.iteration
                     evaluations = self._log_evaluation(writers, bar, speed)
+                    self.folder.write_progress(self.iteration, self.total_iterations, speed)
                     if on_evaluation is not None:
                         on_evaluation(self, evaluations)
                 if c.checkpoint_interval and self.iteration % c.checkpoint_interval == 0:
@@ -382,6 +383,7 @@ class Trainer:
                 writer.flush()
                 writer.close()
         results = self.finish() if self.active else []
+        self.folder.progress.unlink(missing_ok=True)  # it tells how far a run that trains is
         if any(self.diverged):
             seeds = [self.seeds[k] for k, why in enumerate(self.diverged) if why]
             first = self.diverged.index(next(why for why in self.diverged if why))
