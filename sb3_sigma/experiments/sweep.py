@@ -992,18 +992,20 @@ def _progress_counts(
     done = counts.get("finished", 0)
     failed = counts.get("failed", 0) + counts.get("busy", 0)
     now = time.time()
-    running, reached, total = [], 0, 0
-    processes = {folder: (started, size) for started, size, folder in list(starts.values())}
-    for folder, (started, size) in processes.items():
-        record = progress.record(folder)
-        left = None
-        if record is not None:
-            reached, total = reached + record["iteration"], total + record["total"]
-            if record["iterations_per_second"] > 0:
-                left = (record["total"] - record["iteration"]) / record["iterations_per_second"]
-        for _ in range(size):
-            running.append(Running((now - started) / size, None if left is None else left / size))
-    return done, running, failed, ((reached, total) if total else None)
+    running, records = [], {}
+    for started, size, folder in list(starts.values()):
+        if folder not in records:
+            records[folder] = progress.record(folder)
+        record, left = records[folder], None
+        if record is not None and record["iterations_per_second"] > 0:
+            left = (record["total"] - record["iteration"]) / record["iterations_per_second"] / size
+        running.append(Running((now - started) / size, left))
+    reported = [record for record in records.values() if record is not None]
+    iterations = (
+        (sum(r["iteration"] for r in reported), sum(r["total"] for r in reported))
+        if reported else None
+    )  # fmt: skip
+    return done, running, failed, iterations
 
 
 def _mark_running(batch: BatchSpec, starts: dict[str, tuple[float, int, Path]], manifest) -> None:
