@@ -40,15 +40,17 @@ def reordered(source: EpisodeMemory, orders: list[np.ndarray]) -> EpisodeMemory:
     """A memory of ``len(orders)`` seeds whose seed k holds the source's episodes in
     ``orders[k]``."""
     n_agents, horizon = source.histories.shape[2:]
+    rules = source.rules
     memory = EpisodeMemory(
         source.capacity, n_agents, horizon, [c.size for c in source.sigmas],
-        [c.size for c in source.rules], n_seeds=len(orders),
+        None if rules is None else [c.size for c in rules], n_seeds=len(orders),
     )  # fmt: skip
     for e in range(len(orders[0])):
         picks = np.array([order[e] for order in orders])
         memory.add(
             source.histories[0, picks], source.actions[0, picks], source.rewards[0, picks],
-            [c.gather(picks) for c in source.sigmas], [c.gather(picks) for c in source.rules],
+            [c.gather(picks) for c in source.sigmas],
+            None if rules is None else [c.gather(picks) for c in rules],
         )  # fmt: skip
     return memory
 
@@ -122,7 +124,8 @@ def test_sparse_inputs_are_the_dense_inputs(memory, run):
                 columns = sparse.all_columns[k]
                 assert len(set(columns.tolist())) == len(columns)
                 touched = th.nonzero(dense[k].abs().sum(0)).squeeze(1)
-                assert th.equal(columns[sparse.all_valid[k]].sort().values, touched)
+                valid = columns[sparse.all_valid[k]]  # a part whose rows are stored dense: all
+                assert set(touched.tolist()) <= set(valid.tolist())
                 context = slice(layout.history_width, layout.input_size)
                 n_distinct = len(th.unique(dense[k][:, context], dim=0))
                 assert int(sparse.pick[k].max()) + 1 == n_distinct
@@ -132,6 +135,47 @@ def test_sparse_inputs_are_the_dense_inputs(memory, run):
     sparse = memory.sparse_inputs(layout, slots)
     assert sparse.all_columns.shape[1] < layout.input_size / 4
     assert sparse.shared.values.shape[2] < 50 / 2
+
+
+@pytest.fixture(scope="module")
+def stochastic(tmp_path_factory):
+    """A sigma-DQN run under individual actions: its sigma rows are dense (stochastic rules)
+    and few per minibatch once the greedy rules settle."""
+    config = RunConfig(
+        horizon=3, learner="sigma", exploration="individual-actions", iterations=10,
+        buffer_size=200, learning_starts=50, batch_size=8, progress=False, seed=4,
+    )  # fmt: skip
+    trainer = Trainer(config, tmp_path_factory.mktemp("stochastic"))
+    for _ in range(200):
+        trainer.run_iteration()
+    rng = np.random.default_rng(3)
+    memory = reordered(trainer.memory, [rng.permutation(200) for _ in range(3)])
+    return memory, trainer.layouts
+
+
+def test_dense_stored_contexts_are_copied_whole_once_per_distinct_context(stochastic):
+    memory, layouts = stochastic
+    layout = layouts[0][2]
+    assert memory.sigmas[2].dense_row  # sigma_2 rows stored dense
+    slots = np.random.default_rng(1).integers(0, memory.size, (3, 50))
+    sparse = memory.sparse_inputs(layout, slots)
+    assert th.equal(sparse.dense(), th.from_numpy(memory.inputs(layout, slots)))
+    assert sparse.shared.columns.shape[1] == layout.sigma_size  # every sigma column, valid
+    assert bool(sparse.shared.valid.all())
+    assert sparse.shared.values.shape[2] < 50  # each distinct sigma once
+    rng = np.random.default_rng(0)  # minibatches of 16: mostly smaller than dense so
+    draws = [rng.integers(0, memory.size, (3, 16)) for _ in range(20)]
+    assert sum(memory.sparse_inputs(layout, d, 0.5) is not None for d in draws) >= 15
+
+
+def test_sparse_training_on_dense_stored_contexts_gives_the_dense_numbers(stochastic):
+    memory, layouts = stochastic
+    dense, sparse = (chain(memory, layouts, mode, i=0) for mode in ("off", "on"))
+    train(*dense, 60)
+    train(*sparse, 60)
+    for a, b in zip(dense, sparse, strict=True):
+        assert_close_states(a, b)
+        np.testing.assert_allclose(a.last_losses, b.last_losses, rtol=RTOL)
 
 
 @pytest.mark.parametrize("hidden", [0, 16])
@@ -260,7 +304,8 @@ def test_a_seed_does_not_depend_on_its_companions_on_the_sparse_path(run):
         own = lone.export_seed(0).policy.optimizer.state_dict()["state"]
         for index, entry in own.items():
             v = entry["square_avg"]
-            th.testing.assert_close(seed[index]["square_avg"], v, rtol=1e-6, atol=0)
+            atol = 1e-6 * float(v.abs().max())  # as the parameters: rounding near zero
+            th.testing.assert_close(seed[index]["square_avg"], v, rtol=1e-6, atol=atol)
 
 
 def test_save_and_load_round_trip_on_the_sparse_path(run, tmp_path):

@@ -133,8 +133,9 @@ class NextStepDQN(DQN):
         """:meth:`train` builds its minibatches as :class:`~sb3_sigma.learning.replay.SparseInputs`
         and steps the first layer on the touched columns only (``sparse_inputs``: ``"on"``, or
         ``"auto"`` with at least :data:`SPARSE_MIN_INPUTS` inputs and a first layer of at
-        least :data:`SPARSE_MIN_HIDDEN` units; a minibatch touching more than
-        :data:`SPARSE_MAX_FRACTION` of the columns is still taken dense). CPU only."""
+        least :data:`SPARSE_MIN_HIDDEN` units). Every minibatch is then taken sparse: held
+        once per distinct context it is never larger than the dense one, and one path for
+        every minibatch keeps a seed's rounding the same alone and in a batch. CPU only."""
         if not self.seed_batched or self.sparse_inputs == "off" or self.device.type != "cpu":
             return False  # on a GPU the dense batched products are the fast path
         first = self.policy.q_net.layers[0]
@@ -222,7 +223,7 @@ class NextStepDQN(DQN):
         for _ in range(gradient_steps):
             if sparse:
                 batch = self.replay_buffer.sample_sparse(
-                    batch_size, SPARSE_MAX_FRACTION, observations=own, next_observations=following
+                    batch_size, observations=own, next_observations=following
                 )
             else:
                 batch = seed_major(self.replay_buffer.sample(batch_size))
@@ -440,8 +441,6 @@ SPARSE_MODES = ("auto", "on", "off")
 #: in whole runs for a linear network (3 units), where building the sparse minibatch costs what
 #: it saves.
 SPARSE_MIN_INPUTS, SPARSE_MIN_HIDDEN = 256, 32
-#: A minibatch touching more than this fraction of a learner's input columns is taken dense.
-SPARSE_MAX_FRACTION = 0.5
 
 #: The SB3 settings an exported seed takes from its batch.
 _EXPORTED_SETTINGS = (

@@ -340,8 +340,8 @@ class EpisodeMemory:
 
         :param layout: the input layout of (agent, t).
         :param slots: ``[K, B]``, one row of slots per seed.
-        :param max_fraction: ``None`` is returned instead when some seed's minibatch touches
-            more than this fraction of the input columns (the dense form is then cheaper).
+        :param max_fraction: ``None`` is returned instead when the sparse form would hold more
+            than this fraction of the dense one's values (at 1.0, never).
         """
         K, B = slots.shape
         n = layout.input_size
@@ -372,12 +372,23 @@ class EpisodeMemory:
         counts = np.bincount(seed_of, minlength=K)
         n_distinct = int(counts.max())
         rank = np.arange(len(distinct)) - (np.cumsum(counts) - counts)[seed_of]
-        parts = []
+        parts, representatives = [], ring[first]
         for column, start, size in contexts:
-            at, index, values = column.nonzeros(ring[first], size)
-            parts.append((seed_of[at] * n_distinct + rank[at], index + start, values))
-        triples = (np.concatenate(arrays) for arrays in zip(*parts, strict=True))
-        shared = _compact(*triples, K, n_distinct, ~own)
+            stored_dense = column.slot_row[representatives] >= 0
+            if column is contexts[0][0] and 2 * stored_dense.sum() > len(representatives):
+                # sigma under stochastic rules: every column, copied whole
+                parts.append(_whole(column, representatives, start, size, seed_of, rank, K, n))
+            else:  # sparse sigma, and the rules (a few hundred columns): the touched columns
+                at, index, values = column.nonzeros(representatives, size)
+                allowed = np.zeros(n, dtype=bool)
+                allowed[start : start + size] = True
+                row = seed_of[at] * n_distinct + rank[at]
+                parts.append(_compact(row, index + start, values, K, n_distinct, allowed))
+        shared = SparseInputs(
+            *(th.cat([getattr(part, name) for part in parts], dim=1)
+              for name in ("columns", "values", "valid")),
+            n,
+        )  # fmt: skip
         pick = th.from_numpy(rank[inverse.reshape(-1)].reshape(K, B))
         return _within(
             SparseInputs(inputs.columns, inputs.values, inputs.valid, n, shared, pick),
@@ -466,8 +477,8 @@ class LearnerReplayBuffer(BaseBuffer):
         next_observations: bool = True,
     ) -> ReplayBufferSamples:
         """The minibatch :meth:`sample` would give (the same draws), with ``observations`` and
-        ``next_observations`` (those asked for) as :class:`SparseInputs` where no seed's
-        minibatch touches more than ``max_fraction`` of that input's columns, and as the dense
+        ``next_observations`` (those asked for) as :class:`SparseInputs` where they hold at
+        most ``max_fraction`` of the dense values (at 1.0, always), and as the dense
         ``[K, B, n]`` tensor otherwise (always dense at the last step, where there is no next
         input)."""
         slots = self._draw(batch_size)
@@ -562,11 +573,39 @@ def _compact(
     )  # fmt: skip
 
 
+def _whole(
+    column: ContextColumn,
+    slots: np.ndarray,
+    start: int,
+    size: int,
+    seed_of: np.ndarray,
+    rank: np.ndarray,
+    K: int,
+    n: int,
+) -> SparseInputs:
+    """The context rows of ``slots`` (seed ``seed_of[j]``'s distinct context ``rank[j]``) over
+    all ``size`` columns of their part, which starts at input column ``start``: rows stored
+    dense (stochastic rules) are copied whole, every column marked valid."""
+    n_distinct = int(rank.max()) + 1
+    block = np.zeros((len(slots), size), dtype=np.float32)
+    column.gather_into(slots, block)
+    values = np.zeros((K, n_distinct, size), dtype=np.float32)
+    values[seed_of, rank] = block
+    columns = np.broadcast_to(np.arange(start, start + size), (K, size)).copy()
+    return SparseInputs(
+        th.from_numpy(columns), th.from_numpy(values.transpose(0, 2, 1).copy()),
+        th.ones((K, size), dtype=th.bool), n,
+    )  # fmt: skip
+
+
 def _within(inputs: SparseInputs, max_fraction: float, n: int) -> SparseInputs | None:
-    """``inputs``, or ``None`` when some seed touches more than ``max_fraction`` of the ``n``
-    columns."""
-    touched = inputs.all_valid.sum(dim=1)
-    return None if int(touched.max()) > max_fraction * n else inputs
+    """``inputs``, or ``None`` when their values (the rows' own part, and each distinct
+    context once) are more than ``max_fraction`` of the dense minibatch's ``n`` per row."""
+    _, width, rows = inputs.values.shape
+    size = width * rows
+    if inputs.shared is not None:
+        size += inputs.shared.values.shape[1] * inputs.shared.values.shape[2]
+    return None if size > max_fraction * n * rows else inputs
 
 
 def _flat(array: np.ndarray) -> np.ndarray:
