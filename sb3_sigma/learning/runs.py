@@ -2,11 +2,11 @@
 
 A run folder holds ``config.json`` (the settings), ``command.txt`` (the command line), ``tb/``
 (TensorBoard events), ``models/agent{i}_t{t}.zip`` (one standard SB3 zip per learner),
-``checkpoint.pt`` (when checkpoints are on), ``progress.json`` (while it trains: how far, rewritten
-at every evaluation), ``results.json`` (the final evaluation, or the ``"diverged"`` status) and, for
-runs of a sweep, ``sweep_run.json``. A run trained in a batch
-of seeds (``train.py --seeds``) has no checkpoint of its own but a ``batch.json`` naming its
-batch folder, which holds the batch's ``config.json`` (of its first seed), ``command.txt``,
+``checkpoint.pt`` (when checkpoints are on), ``progress.json`` (while it trains: how far,
+rewritten at every evaluation), ``results.json`` (the final evaluation, or the ``"diverged"``
+status) and, for runs of a sweep, ``sweep_run.json``. A run trained in a batch of seeds
+(``train.py --seeds``) has no checkpoint of its own but a ``batch.json`` naming its batch
+folder, which holds the batch's ``config.json`` (of its first seed), ``command.txt``,
 ``checkpoint.pt``, ``progress.json`` and a ``batch.json`` listing the seeds and their run
 folders.
 :class:`RunFolder` is the one place that knows these names; files are replaced atomically, so a
@@ -127,6 +127,7 @@ class RunFolder:
                 os.replace(partial, final)
 
     def write_progress(self, iteration: int, total: int, iterations_per_second: float) -> None:
+        """Replace ``progress.json``: the iteration reached, of ``total``, at this speed."""
         record = {
             "iteration": iteration,
             "total": total,
