@@ -22,17 +22,25 @@ from sb3_sigma.learning.trainer import Trainer
 BATCH, RTOL = 16, 1e-5
 
 
+def trained(folder, **settings) -> Trainer:
+    """A Dec-Tiger h = 3 trainer after 200 iterations (its memory full)."""
+    config = RunConfig(
+        horizon=3, iterations=10, buffer_size=200, batch_size=8, progress=False, **settings
+    )
+    trainer = Trainer(config, folder)
+    for _ in range(200):
+        trainer.run_iteration()
+    return trainer
+
+
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     """A real sigma-delta run's memory (Dec-Tiger h = 3: sigma_2 has 2,592 entries, 32 of
     them non-zero under deterministic rules) and its layouts."""
-    config = RunConfig(
-        horizon=3, learner="sigma-delta", exploration="sequenced", iterations=10,
-        buffer_size=200, learning_starts=200, batch_size=8, progress=False, seed=3,
+    trainer = trained(
+        tmp_path_factory.mktemp("run"), learner="sigma-delta", exploration="sequenced",
+        learning_starts=200, seed=3,
     )  # fmt: skip
-    trainer = Trainer(config, tmp_path_factory.mktemp("run"))
-    for _ in range(200):
-        trainer.run_iteration()
     return trainer.memory, trainer.layouts
 
 
@@ -141,13 +149,10 @@ def test_sparse_inputs_are_the_dense_inputs(memory, run):
 def stochastic(tmp_path_factory):
     """A sigma-DQN run under individual actions: its sigma rows are dense (stochastic rules)
     and few per minibatch once the greedy rules settle."""
-    config = RunConfig(
-        horizon=3, learner="sigma", exploration="individual-actions", iterations=10,
-        buffer_size=200, learning_starts=50, batch_size=8, progress=False, seed=4,
+    trainer = trained(
+        tmp_path_factory.mktemp("stochastic"), learner="sigma", exploration="individual-actions",
+        learning_starts=50, seed=4,
     )  # fmt: skip
-    trainer = Trainer(config, tmp_path_factory.mktemp("stochastic"))
-    for _ in range(200):
-        trainer.run_iteration()
     rng = np.random.default_rng(3)
     memory = reordered(trainer.memory, [rng.permutation(200) for _ in range(3)])
     return memory, trainer.layouts

@@ -741,13 +741,13 @@ class Progress:
 
     def record(self, folder: Path) -> dict | None:
         """A running process's ``progress.json``, read again only when it changed."""
-        path = RunFolder(folder).progress
+        run = RunFolder(folder)
         try:
-            stamp = path.stat().st_mtime_ns
+            stamp = run.progress.stat().st_mtime_ns
         except OSError:
             return None
         if folder not in self._records or self._records[folder][0] != stamp:
-            self._records[folder] = (stamp, RunFolder(folder).read_progress())
+            self._records[folder] = (stamp, run.read_progress())
         return self._records[folder][1]
 
     def show(

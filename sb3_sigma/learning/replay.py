@@ -352,8 +352,8 @@ class EpisodeMemory:
         own = np.zeros(n, dtype=bool)
         own[: layout.history_width] = True
         inputs = _compact(at, index, table[at, index], K, B, own)
-        contexts = [
-            (columns[layout.t], part.start, size)
+        contexts = [  # (column, first input column, width, is sigma)
+            (columns[layout.t], part.start, size, columns is self.sigmas)
             for columns, part, size in (
                 (self.sigmas, layout.sigma_columns, layout.sigma_size),
                 (self.rules, layout.rule_columns, layout.rule_size),
@@ -364,18 +364,17 @@ class EpisodeMemory:
             return _within(inputs, max_fraction, n)
         # Each seed's distinct contexts: its distinct (stored sigma, stored rules) pairs
         code = np.repeat(np.arange(K), B)
-        for column, _, _ in contexts:
+        for column, *_ in contexts:
             stored, entry = np.unique(column.slot_entry[ring], return_inverse=True)
             code = code * len(stored) + entry.reshape(-1)
         distinct, first, inverse = np.unique(code, return_index=True, return_inverse=True)
         seed_of = first // B
-        counts = np.bincount(seed_of, minlength=K)
+        counts, rank = _per_seed(seed_of, K)
         n_distinct = int(counts.max())
-        rank = np.arange(len(distinct)) - (np.cumsum(counts) - counts)[seed_of]
         parts, representatives = [], ring[first]
-        for column, start, size in contexts:
+        for column, start, size, is_sigma in contexts:
             stored_dense = column.slot_row[representatives] >= 0
-            if column is contexts[0][0] and 2 * stored_dense.sum() > len(representatives):
+            if is_sigma and 2 * stored_dense.sum() > len(representatives):
                 # sigma under stochastic rules: every column, copied whole
                 parts.append(_whole(column, representatives, start, size, seed_of, rank, K, n))
             else:  # sparse sigma, and the rules (a few hundred columns): the touched columns
@@ -551,9 +550,8 @@ def _compact(
     touched[key] = True
     keys = np.flatnonzero(touched)  # seed-major, ascending
     owner = keys // n_pool
-    counts = np.bincount(owner, minlength=K)
+    counts, rank = _per_seed(owner, K)
     width = max(int(counts.max()), min(n_pool, 1))  # no columns only where none is allowed
-    rank = np.arange(len(keys)) - (np.cumsum(counts) - counts)[owner]
     column_of = np.empty((K, width), dtype=np.int64)
     column_of[owner, rank] = pool[keys - owner * n_pool]
     short = np.flatnonzero(counts < width)
@@ -596,6 +594,13 @@ def _whole(
         th.from_numpy(columns), th.from_numpy(values.transpose(0, 2, 1).copy()),
         th.ones((K, size), dtype=th.bool), n,
     )  # fmt: skip
+
+
+def _per_seed(owner: np.ndarray, K: int) -> tuple[np.ndarray, np.ndarray]:
+    """For items in seed-major order (``owner``: each item's seed, ascending): how many each of
+    the K seeds has, and each item's position among its seed's."""
+    counts = np.bincount(owner, minlength=K)
+    return counts, np.arange(len(owner)) - (np.cumsum(counts) - counts)[owner]
 
 
 def _within(inputs: SparseInputs, max_fraction: float, n: int) -> SparseInputs | None:
