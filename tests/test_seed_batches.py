@@ -113,9 +113,77 @@ def test_seeds_are_parsed_and_named():
     assert named.batch_name([2, 3]) == "grid-seeds2-3" and named.seed_config(2).name == "grid-s2"
 
 
-def test_forcing_trains_one_seed_per_process(tmp_path):
+FORCED = dict(
+    learner="sigma-delta", exploration="sequenced", force_policy=["OL", "Li", "Li"],
+    iterations=100, learning_starts=50, buffer_size=200, eval_interval=50,
+    force_max_iterations=400, checkpoint_interval=25,
+)  # fmt: skip
+
+
+class Interrupted(Exception):
+    pass
+
+
+def saved_learners(folder) -> list[tuple[dict, dict]]:
+    """Every saved learner's parameters and optimizer state."""
+    from sb3_sigma.learning.dqn import NextStepDQN
+
+    saved = []
+    for path in sorted((folder / "models").glob("*.zip")):
+        learner = NextStepDQN.load(path)
+        saved.append((learner.policy.state_dict(), learner.policy.optimizer.state_dict()["state"]))
+    return saved
+
+
+@pytest.mark.parametrize("net, sparse_inputs", [("small", "auto"), ("large", "off")])
+def test_forced_starts_train_in_a_batch_as_alone(tmp_path, net, sparse_inputs):
+    """Table 9.3's forced starts in one batch: the seeds' forcing phases end at different
+    iterations, each restarts its own memory and waits for its own learning_starts while the
+    others learn, and each ends its own budget; interrupted after some seeds finished and
+    resumed, every seed's results, networks and RMSprop state are bitwise its lone run's. (On
+    the sparse path they agree to float rounding, as for any batch; the lazy RMSprop's part
+    is tested in test_sparse.)"""
+    seeds = list(range(6))
+    settings = dict(FORCED, net=net, sparse_inputs=sparse_inputs)
+    lone = {}
+    for seed in seeds:
+        config = small(**settings, seed=seed, log_dir=str(tmp_path / "lone"))
+        (lone[seed],) = Trainer.create(config, ["test"]).train()
+    ends = {result["force_phase_iterations"] for result in lone.values()}
+    assert len(ends) > 1  # the phases end apart, so the batch holds seeds out
+
+    def interrupt(trainer, evaluations):
+        if trainer.iteration == 250:
+            raise Interrupted
+
+    batch = Trainer.create(small(**settings, log_dir=str(tmp_path / "batch")), ["test"], seeds)
+    with pytest.raises(Interrupted):
+        batch.train(on_evaluation=interrupt)
+    early = [k for k in seeds if lone[k]["iterations"] < 250]
+    assert early and batch.finished == [k in early for k in seeds]
+    resumed = Trainer.resume(batch.folder.path)
+    assert resumed.finished == batch.finished
+    results = resumed.train()
+    assert [result["run"] for result in results] == [folder.name for folder in batch.runs]
+    for k, (result, folder) in enumerate(zip(results, batch.runs, strict=True)):
+        alone = lone[k]
+        for key in ("iterations", "force_phase_iterations", "exact_value", "mean_reward"):
+            assert result[key] == alone[key], key
+        assert result["seeds_in_process"] == 6
+        mine = saved_learners(folder.path)
+        theirs = saved_learners(tmp_path / "lone" / alone["run"])
+        for (params, state), (lone_params, lone_state) in zip(mine, theirs, strict=True):
+            for name, value in params.items():
+                assert th.equal(value, lone_params[name]), name
+            for index, entry in state.items():
+                assert th.equal(entry["square_avg"], lone_state[index]["square_avg"])
+
+
+def test_forced_batches_refuse_an_optimizer_with_a_shared_step_count(tmp_path):
+    forced = small(force_policy=["OL", "OL", "OL"], optimizer="adam")
     with pytest.raises(ConfigError, match="one seed per process"):
-        Trainer(small(force_policy=["OL", "OL", "OL"]), tmp_path / "b", seeds=[0, 1])
+        Trainer(forced, tmp_path / "b", seeds=[0, 1])
+    Trainer(small(force_policy=["OL", "OL", "OL"]), tmp_path / "c", seeds=[0, 1])  # RMSprop
 
 
 BATCH = [*TINY, "--iterations", "400", "--checkpoint-interval", "100", "--learner", "sigma",
@@ -188,7 +256,10 @@ def test_a_killed_batch_resumes_to_each_seed_alone(tmp_path):
     [
         (["--seeds", "0-1", "--seed", "3"], "--seed and --seeds"),
         (["--seeds", "1,1"], "twice"),
-        (["--seeds", "0-1", "--force-policy", "OL,OL,OL"], "one seed per process"),
+        (
+            ["--seeds", "0-1", "--force-policy", "OL,OL,OL", "--optimizer", "adam"],
+            "one seed per process",
+        ),
         (["--seeds", "0-1", "--device", "gpu"], "--device"),
     ],
 )

@@ -14,7 +14,7 @@ from gymnasium import spaces
 from stable_baselines3 import DQN
 
 from sb3_sigma.learning.config import RunConfig
-from sb3_sigma.learning.dqn import SPARSE_MIN_HIDDEN, SPARSE_MIN_INPUTS, NextStepDQN
+from sb3_sigma.learning.dqn import SPARSE_MIN_HIDDEN, SPARSE_MIN_INPUTS, NextStepDQN, SeedsHeldOut
 from sb3_sigma.learning.lazy_rmsprop import LazyRMSprop, column_major_, is_column_major
 from sb3_sigma.learning.replay import EpisodeMemory
 from sb3_sigma.learning.trainer import Trainer
@@ -264,6 +264,41 @@ def test_lazy_rmsprop_is_torch_rmsprop_with_untouched_columns():
     assert th.equal(untouched, start[:, :, n_in // 2 :])
     fresh = th.optim.RMSprop([th.nn.Parameter(start.clone())], lr=0.01)
     fresh.load_state_dict(lazy_state)  # a standard torch RMSprop state
+
+
+def test_a_seed_held_out_of_lazy_steps_is_as_if_it_never_took_them():
+    """Seed 1 sits out steps 20-39 (a forced start waiting for its memory) while seeds 0 and 2
+    step: every seed's weights and square averages are those of torch's RMSprop on that seed
+    alone, taking only its own steps (to float rounding: the lazy decays are one rounding)."""
+    K, n_out, n_in, steps, held = 3, 4, 30, 60, range(20, 40)
+    rng = np.random.default_rng(1)
+    start = th.from_numpy(rng.standard_normal((K, n_out, n_in)).astype(np.float32))
+    alone = [th.nn.Parameter(start[k : k + 1].clone()) for k in range(K)]
+    alone_bias = [th.nn.Parameter(th.zeros(1, n_out)) for _ in range(K)]
+    alone_opts = [th.optim.RMSprop([w, b], lr=0.01) for w, b in zip(alone, alone_bias, strict=True)]
+    lazy = column_major_(th.nn.Parameter(start.clone()))
+    bias = th.nn.Parameter(th.zeros(K, n_out))  # a parameter torch's RMSprop steps itself
+    lazy_opt = LazyRMSprop([lazy, bias], lazy=[lazy], lr=0.01)
+    for step in range(steps):
+        columns = th.from_numpy(np.stack([rng.choice(n_in, 5, replace=False) for _ in range(K)]))
+        grad = th.from_numpy(rng.standard_normal((K, n_out, 5)).astype(np.float32))
+        full = th.zeros(K, n_out, n_in).scatter_(2, columns.unsqueeze(1).expand_as(grad), grad)
+        for k in range(K):
+            if not (k == 1 and step in held):
+                alone[k].grad, alone_bias[k].grad = full[k : k + 1], th.ones(1, n_out) * step
+                alone_opts[k].step()
+        out = SeedsHeldOut([lazy, bias], lazy_opt, np.array([1])) if step in held else None
+        lazy_opt.set_column_grad(lazy, columns, grad)
+        bias.grad = th.ones(K, n_out) * step
+        lazy_opt.step()
+        if out is not None:
+            out.put_back()
+    state = lazy_opt.state_dict()["state"][0]["square_avg"]
+    for k in range(K):
+        assert th.equal(bias[k : k + 1], alone_bias[k])
+        th.testing.assert_close(lazy[k : k + 1].detach(), alone[k].detach(), rtol=1e-6, atol=1e-7)
+        expected = alone_opts[k].state_dict()["state"][0]["square_avg"]
+        th.testing.assert_close(state[k : k + 1], expected, rtol=1e-6, atol=0)
 
 
 def test_a_lazy_rmsprop_that_never_stepped_reads_and_saves_as_torchs(run, tmp_path):

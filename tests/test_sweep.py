@@ -478,9 +478,10 @@ def test_dask_sweep_reports_an_unreachable_scheduler(tmp_path, capsys, monkeypat
 # --- seeds in batches (--seeds-per-process) -----------------------------------------------------
 
 
-def test_seeds_are_grouped_into_even_batches_and_forced_runs_alone(tmp_path):
+def test_seeds_are_grouped_into_even_batches_and_forced_runs_with_adam_alone(tmp_path):
     """Planning only: a configuration's seeds in the fewest even batches of at most K, each a
-    ``train.py --seeds`` named after the configuration; forced configurations one per process."""
+    ``train.py --seeds`` named after the configuration; forced configurations too, but one per
+    process under Adam (whose step count a batch's seeds would share)."""
     plan = plan_sweep(load_experiment(EXPERIMENTS / "table9.1.toml"), tmp_path, "quick", seeds=60)
     batches = plan_batches(plan)
     assert [(b.name, len(b.runs)) for b in batches] == [
@@ -496,9 +497,14 @@ def test_seeds_are_grouped_into_even_batches_and_forced_runs_alone(tmp_path):
     assert [b.name for b in alone][:3] == ["small-sigma-delta-s0", "small-sigma-delta-s1",
                                            "small-sigma-delta-s2"]  # fmt: skip
     assert all(b.arguments == b.runs[0].arguments for b in alone)
-    forced = plan_sweep(load_experiment(EXPERIMENTS / "table9.3.toml"), tmp_path, "quick", seeds=3)
+    table = load_experiment(EXPERIMENTS / "table9.3.toml")
+    forced = plan_sweep(table, tmp_path, "quick", seeds=3)
     assert forced.seeds_per_process == 50
     batches = plan_batches(forced)
+    assert len(batches) == 10 and all(len(b.runs) == 3 for b in batches)
+    assert batches[0].name == "small-OL-Li-Li-seeds0-2"
+    adam = plan_sweep(table, tmp_path, "quick", seeds=3, overrides={"optimizer": "adam"})
+    batches = plan_batches(adam)
     assert len(batches) == 30 and all(len(b.runs) == 1 for b in batches)
     assert all(b.arguments == b.runs[0].arguments and "--seed" in b.arguments for b in batches)
     with pytest.raises(ConfigError, match="--seeds-per-process must be from 1 to 1000"):

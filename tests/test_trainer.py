@@ -151,9 +151,10 @@ def test_forcing_phase_reaches_the_forced_policy_then_learns(tmp_path):
     )  # fmt: skip
     trainer = Trainer(config, tmp_path)
     (results,) = trainer.train()
-    assert trainer.force_reached
-    assert results["force_phase_iterations"] == trainer.force_ended_at < 3_000
-    assert results["iterations"] == trainer.force_ended_at + 20
+    assert trainer.force_reached == [True]
+    (ended,) = trainer.force_ended_at
+    assert results["force_phase_iterations"] == ended < 3_000
+    assert results["iterations"] == ended + 20
     assert trainer.memory.size == 20  # the memory restarted with the true reward
 
 

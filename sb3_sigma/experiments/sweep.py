@@ -11,9 +11,10 @@ Every process is ``python -m sb3_sigma.train ... --log-dir OUT --torch-threads 1
 ``--seeds-per-process`` seeds of one configuration (``--seeds 0-49 --name <configuration>``,
 each seed into its run folder ``<configuration>-s<seed>``, the batch's checkpoint in
 ``<configuration>-seeds0-49``), or one run alone (``--seed S --name <configuration>-s<S>``;
-forced configurations always run alone). So a sweep's process is exactly one a researcher could
-start by hand, and sweeps work from any install of the package. What the disk says is the
-truth, the manifest ``OUT/sweep.json`` is the record (one entry per run):
+forced configurations with Adam always run alone, ``RunConfig.trains_alone``). So a sweep's
+process is exactly one a researcher could start by hand, and sweeps work from any install of
+the package. What the disk says is the truth, the manifest ``OUT/sweep.json`` is the record
+(one entry per run):
 
 - ``results.json`` in the run folder: finished, skipped on a restart;
 - a checkpoint (``checkpoint.pt`` of a lone run, or of the batch folder its ``batch.json``
@@ -133,7 +134,7 @@ class SweepPlan:
     """The runs of one sweep and what the manifest says about them.
 
     :param seeds_per_process: the most seeds of a configuration one ``train.py`` trains
-        (forced configurations: always one).
+        (forced configurations with Adam: always one).
     :param batch_arguments: per configuration, the ``train.py`` flags of a batch of its seeds
         but ``--seeds`` (``--name <configuration>``, so that the seeds' run folders are the
         runs' ``<configuration>-s<seed>``).
@@ -150,9 +151,10 @@ class SweepPlan:
     batch_arguments: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     def process_size(self, configuration: str) -> int:
-        """The most seeds of ``configuration`` one process trains: one for a forced start."""
+        """The most seeds of ``configuration`` one process trains (one for a forced start that
+        trains alone, ``RunConfig.trains_alone``)."""
         spec = next(s for s in self.runs if s.configuration == configuration)
-        return 1 if self.configs[spec.name].force_policy else self.seeds_per_process
+        return 1 if self.configs[spec.name].trains_alone else self.seeds_per_process
 
 
 def plan_sweep(
@@ -169,7 +171,7 @@ def plan_sweep(
     :param seeds: run this many seeds (from the file's first seed) instead of the file's.
     :param only: configuration names to keep (default: all).
     :param seeds_per_process: the most seeds of a configuration trained in one process
-        (default :data:`DEFAULT_SEEDS_PER_PROCESS`; forced configurations always one).
+        (default :data:`DEFAULT_SEEDS_PER_PROCESS`; forced configurations with Adam always one).
     :raises ConfigError: a bad budget, configuration name or setting.
     """
     if seeds_per_process is None:
@@ -1195,7 +1197,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="train.py processes at once (default: the usable cores)")  # fmt: skip
     add("--seeds-per-process", type=positive_int, default=None, metavar="K",
         help="train up to K seeds of a configuration in one process, in lockstep (default: "
-        f"{DEFAULT_SEEDS_PER_PROCESS}; forced configurations always 1); a restart skips "
+        f"{DEFAULT_SEEDS_PER_PROCESS}; forced configurations with Adam always 1); a restart skips "
         "finished seeds and resumes a checkpointed batch as it is")  # fmt: skip
     add("--out", default=None, metavar="DIR",
         help="sweep folder (default: sweeps/<experiment>-<budget>)")  # fmt: skip

@@ -270,6 +270,12 @@ class RunConfig:
     def uses_rules(self) -> bool:
         return self.learner == "sigma-delta"
 
+    @property
+    def trains_alone(self) -> bool:
+        """A forced start whose optimizer counts its steps for all seeds at once (Adam's bias
+        correction): its seeds' forcing phases end apart, so it trains one seed per process."""
+        return bool(self.force_policy) and self.optimizer != "rmsprop"
+
     def run_name(self) -> str:
         if self.name:
             return self.name

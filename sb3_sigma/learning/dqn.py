@@ -195,7 +195,9 @@ class NextStepDQN(DQN):
             return network.sparse_forward(observations)
         return network(observations)
 
-    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+    def train(
+        self, gradient_steps: int, batch_size: int = 100, learning: np.ndarray | None = None
+    ) -> None:
         """``gradient_steps`` steps of the next-timestep TD loss (Eq. 4.2.1) for every seed.
 
         Each minibatch is ``[K, B, ...]`` (the ``[B, ...]`` one of a lone learner's buffer is
@@ -204,7 +206,15 @@ class NextStepDQN(DQN):
         RMSprop, being elementwise, keeps every seed's state exactly that of an independent
         RMSprop. Gradient clipping (``max_grad_norm``) scales each seed's gradient by its own
         norm. The mean loss over the steps is recorded per seed in :attr:`last_losses`
-        (``float64 [K]``) and, averaged over the seeds, in ``last_loss``.
+        (``float64 [K]``, NaN for a seed that did not learn) and, averaged over the seeds, in
+        ``last_loss``.
+
+        :param learning: ``bool [K]``, the seeds that take these steps (default: all). The
+            others draw no minibatch, and their parameters and optimizer state are put back as
+            they were, so for them the steps never happened (a forced start whose memory
+            restarted waits for ``learning_starts`` episodes while its companions learn). An
+            optimizer that counts its steps for every seed at once (Adam's bias correction)
+            cannot leave a seed out.
         """
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
@@ -219,14 +229,21 @@ class NextStepDQN(DQN):
         following = self.successor is not None and self.successor.uses_sparse_inputs
         sparse = (own or following) and hasattr(self.replay_buffer, "sample_sparse")
         first = self.policy.q_net.layers[0] if self.seed_batched else None
+        if learning is not None and learning.all():
+            learning = None
+        held, only = None, {}  # a buffer that is not the run's memory takes no `learning`
+        if learning is not None:
+            parameters = self.policy.q_net.parameters()
+            held = SeedsHeldOut(parameters, self.policy.optimizer, np.flatnonzero(~learning))
+            only = {"learning": learning}
         losses = []
         for _ in range(gradient_steps):
             if sparse:
                 batch = self.replay_buffer.sample_sparse(
-                    batch_size, observations=own, next_observations=following
+                    batch_size, observations=own, next_observations=following, **only
                 )
             else:
-                batch = seed_major(self.replay_buffer.sample(batch_size))
+                batch = seed_major(self.replay_buffer.sample(batch_size, **only))
             with th.no_grad():
                 if self.successor is None:
                     target = batch.rewards
@@ -264,6 +281,8 @@ class NextStepDQN(DQN):
                 self._set_first_layer_grad(first.weight, columns, weight.grad, batch.observations)
             self.policy.optimizer.step()
             losses.append(per_seed)
+        if held is not None:
+            held.put_back()
         self._n_updates += gradient_steps
         if not losses:
             self.last_losses = np.full(n_seeds, np.nan)
@@ -271,6 +290,8 @@ class NextStepDQN(DQN):
             self.last_losses = losses[0].cpu().numpy().astype(np.float64)
         else:
             self.last_losses = th.stack(losses).cpu().numpy().mean(axis=0, dtype=np.float64)
+        if learning is not None:
+            self.last_losses[~learning] = np.nan
         self.last_loss = float(self.last_losses[0] if n_seeds == 1 else self.last_losses.mean())
 
     def _set_first_layer_grad(
@@ -447,6 +468,54 @@ _EXPORTED_SETTINGS = (
     "learning_rate", "buffer_size", "learning_starts", "batch_size", "tau", "gamma",
     "target_update_interval", "max_grad_norm", "gradient_steps", "double_dqn",
 )  # fmt: skip
+
+
+class SeedsHeldOut:
+    """Some seeds of stacked parameters kept out of the optimizer steps that follow: their
+    slices of the parameters and of the optimizer state, as they are now, go back by
+    :meth:`put_back` (a state that the steps created goes back to the zeros torch starts it
+    from), so for them the steps never happened.
+
+    :param parameters: stacked parameters ``[K, ...]``, all the optimizer's.
+    :param optimizer: their optimizer: torch's ``RMSprop`` or :class:`LazyRMSprop`.
+    :param seeds: the indices (0..K-1) of the seeds held out.
+    :raises ValueError: the optimizer counts steps for all seeds at once (Adam).
+    """
+
+    def __init__(
+        self, parameters: Sequence[th.Tensor], optimizer: th.optim.Optimizer, seeds: np.ndarray
+    ) -> None:
+        if not isinstance(optimizer, th.optim.RMSprop):
+            raise ValueError(
+                f"{type(optimizer).__name__} counts its steps for every seed at once, so a seed "
+                "cannot sit out a step; use RMSprop"
+            )
+        self.optimizer, self.parameters = optimizer, list(parameters)
+        self.K = self.parameters[0].shape[0]
+        self.index = th.as_tensor(seeds, dtype=th.int64)
+        self.values = [parameter.detach()[self.index] for parameter in self.parameters]
+        self.states = [
+            {name: value[self.index] for name, value in self._seed_state(parameter)}
+            for parameter in self.parameters
+        ]
+        lazy = isinstance(optimizer, LazyRMSprop)
+        self.pending = optimizer.hold_seeds(self.index) if lazy else None
+
+    def _seed_state(self, parameter: th.Tensor):
+        """The optimizer state tensors of ``parameter`` with a seed dimension."""
+        for name, value in self.optimizer.state.get(parameter, {}).items():
+            if th.is_tensor(value) and value.dim() and value.shape[0] == self.K:
+                yield name, value
+
+    @th.no_grad()
+    def put_back(self) -> None:
+        """Give the held seeds back their parameters and optimizer state."""
+        for parameter, value, saved in zip(self.parameters, self.values, self.states, strict=True):
+            parameter[self.index] = value
+            for name, state in self._seed_state(parameter):
+                state[self.index] = saved.get(name, 0.0)
+        if self.pending is not None:
+            self.optimizer.put_back_seeds(self.index, self.pending)
 
 
 def _drawn_seed() -> int:

@@ -27,31 +27,41 @@ def epsilon_soft_rule(greedy: np.ndarray, n_actions: int, epsilon: float) -> np.
 
 
 class Exploration:
-    """One exploration strategy with a constant epsilon.
+    """One exploration strategy and its current epsilon.
 
     :param strategy: one of :data:`STRATEGIES`.
-    :param epsilon: exploration probability.
+    :param epsilon: exploration probability: one for every seed, or one per seed (``[K]``, a
+        batch of forced starts whose forcing phases end at different iterations).
     """
 
-    def __init__(self, strategy: str, epsilon: float) -> None:
+    def __init__(self, strategy: str, epsilon: float | np.ndarray) -> None:
         if strategy not in STRATEGIES:
             raise ValueError(f"unknown exploration {strategy!r}; choose one of {STRATEGIES}")
         self.strategy = strategy
         self.epsilon = epsilon
 
-    def draw(self, horizon: int, n_agents: int, rng: np.random.Generator) -> np.ndarray:
+    def seed_epsilons(self, n_seeds: int) -> np.ndarray:
+        """Each seed's epsilon, ``float64 [K]``."""
+        return np.broadcast_to(np.asarray(self.epsilon, dtype=np.float64), (n_seeds,))
+
+    def draw(
+        self, horizon: int, n_agents: int, rng: np.random.Generator, epsilon: float | None = None
+    ) -> np.ndarray:
         """Which agents follow a random rule at each timestep, ``bool [horizon, n_agents]``.
 
         Individual and sequenced strategies flip one coin per agent and step (Alg. 6), the joint
         strategy one coin per step for all agents (chapter 8); individual actions never replace the
         rule (their randomness lives in the stochastic rule itself).
+
+        :param epsilon: this seed's epsilon (default: :attr:`epsilon`, a single one).
         """
-        if self.strategy == "individual-actions" or self.epsilon == 0.0:
+        epsilon = self.epsilon if epsilon is None else epsilon
+        if self.strategy == "individual-actions" or epsilon == 0.0:
             return np.zeros((horizon, n_agents), dtype=bool)
         if self.strategy == "joint-rules":
-            coins = rng.random(horizon) < self.epsilon
+            coins = rng.random(horizon) < epsilon
             return np.repeat(coins[:, None], n_agents, axis=1)
-        return rng.random((horizon, n_agents)) < self.epsilon
+        return rng.random((horizon, n_agents)) < epsilon
 
     def rules(
         self,
@@ -71,7 +81,10 @@ class Exploration:
         :return: ``float64 [K, n_aoh, n_actions]``.
         """
         if self.strategy == "individual-actions":
-            return epsilon_soft_rule(greedy, n_actions, self.epsilon)
+            epsilon = self.epsilon
+            if np.ndim(epsilon):  # one per seed
+                epsilon = np.asarray(epsilon, dtype=np.float64)[:, None, None]
+            return epsilon_soft_rule(greedy, n_actions, epsilon)
         actions = greedy
         if explore.any():
             actions = np.array(greedy, dtype=np.int64)

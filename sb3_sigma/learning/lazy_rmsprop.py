@@ -192,6 +192,19 @@ class LazyRMSprop(th.optim.RMSprop):
         for parameter, last in self._lazy.items():
             last.fill_(self._clock(parameter))
 
+    def hold_seeds(self, seeds: th.Tensor) -> tuple[list[int], list[th.Tensor]]:
+        """Before steps that seeds ``seeds`` (indices) sit out: the clocks and, per lazy
+        parameter, when each of their columns was last brought up to date."""
+        clocks = [self._clock(parameter) for parameter in self._lazy]
+        return clocks, [last[seeds] for last in self._lazy.values()]
+
+    def put_back_seeds(self, seeds: th.Tensor, held: tuple[list[int], list[th.Tensor]]) -> None:
+        """After those steps (their parameters and square averages already put back): shift
+        their columns' last update by the steps they sat out, so that each column's pending
+        decays (``clock - last``) are what they were, as if the steps had never happened."""
+        for (parameter, last), clock, saved in zip(self._lazy.items(), *held, strict=True):
+            last[seeds] = saved + (self._clock(parameter) - clock)
+
     def pending_state_dict(self) -> dict:
         """The live state with its decays still pending, and when each column was last brought
         up to date: what a checkpoint holds, so that a resumed run rounds exactly as the

@@ -75,7 +75,9 @@ def plan_episode(
     explore = None
     diverged = np.full(n_seeds, "", dtype=object)
     if exploration is not None:
-        explore = np.stack([exploration.draw(horizon, n, rng) for rng in rngs])
+        epsilons = exploration.seed_epsilons(n_seeds)
+        draws = zip(rngs, epsilons, strict=True)
+        explore = np.stack([exploration.draw(horizon, n, rng, eps) for rng, eps in draws])
     tracker = BatchedSigmaTracker(problem, n_seeds, first.statistic) if sees_sigma else None
     rules, sigmas, rule_rows = [], [] if sees_sigma else None, [] if sees_rules else None
     empty = np.zeros((n_seeds, 0), dtype=np.float32)

@@ -234,7 +234,11 @@ class EpisodeMemory:
     """A FIFO ring of the last ``capacity`` training episodes of each of K seeds.
 
     The seeds run in lockstep (one episode each per iteration), so they share the ring's
-    position; their episodes never mix. Contexts of all seeds share one
+    position; their episodes never mix. Each seed's episodes are the window of its ring that
+    starts at ``starts[k]`` and holds ``sizes[k]`` episodes: the same for every seed, unless a
+    seed forgot its own (:meth:`clear` of some seeds, when their forcing phases end); its j-th
+    episode is in slot ``(starts[k] + j) % capacity``, where a lone run that forgot at the same
+    iteration has it in slot j. Contexts of all seeds share one
     :class:`ContextColumn` per step (slot ``k * capacity + position``), so a value several seeds
     hold (sigma_0 is b0 for all) is stored once, and a minibatch of all seeds is gathered in one
     operation.
@@ -265,7 +269,13 @@ class EpisodeMemory:
         self.sigmas = self._columns(sigma_sizes)
         self.rules = self._columns(rule_sizes)
         self.pos = 0
-        self.size = 0
+        self.starts = np.zeros(n_seeds, dtype=np.int64)
+        self.sizes = np.zeros(n_seeds, dtype=np.int64)
+
+    @property
+    def size(self) -> int:
+        """Episodes held by every seed (the fewest any seed holds)."""
+        return int(self.sizes.min())
 
     def _columns(self, sizes: Sequence[int] | None) -> list[ContextColumn] | None:
         if sizes is None:
@@ -300,16 +310,24 @@ class EpisodeMemory:
                     for k in range(self.n_seeds):
                         column.put(k * self.capacity + slot, step_rows[k])
         self.pos = (slot + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
+        np.minimum(self.sizes + 1, self.capacity, out=self.sizes)
 
-    def clear(self) -> None:
-        """Forget every episode (used when a forcing phase ends)."""
+    def clear(self, seeds: Sequence[int] | None = None) -> None:
+        """Forget every episode of ``seeds`` (default: all; used when a forcing phase ends):
+        their windows start empty at the next slot written."""
+        seeds = range(self.n_seeds) if seeds is None else seeds
         for columns in (self.sigmas, self.rules):
             for column in columns or ():
-                for slot in range(self.n_seeds * self.capacity):
-                    column.release(slot)
-        self.pos = 0
-        self.size = 0
+                for k in seeds:
+                    for slot in range(k * self.capacity, (k + 1) * self.capacity):
+                        column.release(slot)
+        for k in seeds:
+            self.starts[k], self.sizes[k] = self.pos, 0
+
+    def window_slots(self, draws: np.ndarray) -> np.ndarray:
+        """The ring slots ``[K, B]`` of each seed's ``draws`` (``[K, B]``, positions in its
+        window, ``0 <= draw < sizes[k]``)."""
+        return (self.starts[:, None] + draws) % self.capacity
 
     def ring_slots(self, slots: np.ndarray) -> np.ndarray:
         """Flat indices into the seeds' rings (``k * capacity + slot``) of ``[K, B]`` slots."""
@@ -404,7 +422,8 @@ class EpisodeMemory:
     def state_dict(self) -> dict:
         state = {
             "pos": self.pos,
-            "size": self.size,
+            "starts": self.starts,
+            "sizes": self.sizes,
             "histories": self.histories,
             "actions": self.actions,
             "rewards": self.rewards,
@@ -416,7 +435,11 @@ class EpisodeMemory:
         return state
 
     def load_state_dict(self, state: dict) -> None:
-        self.pos, self.size = int(state["pos"]), int(state["size"])
+        self.pos = int(state["pos"])
+        if "sizes" in state:
+            self.starts[...], self.sizes[...] = state["starts"], state["sizes"]
+        else:  # a checkpoint written before seeds had their own windows
+            self.starts[...], self.sizes[...] = 0, int(state["size"])
         self.histories[...] = state["histories"]
         self.actions[...] = state["actions"]
         self.rewards[...] = state["rewards"]
@@ -464,9 +487,15 @@ class LearnerReplayBuffer(BaseBuffer):
     def add(self, *args, **kwargs) -> None:
         raise NotImplementedError("transitions are written once per episode via EpisodeMemory.add")
 
-    def sample(self, batch_size: int, env=None) -> ReplayBufferSamples:
-        """A minibatch of every seed, ``[K, batch_size, ...]``."""
-        return self._get_samples(self._draw(batch_size))
+    def sample(
+        self, batch_size: int, env=None, learning: np.ndarray | None = None
+    ) -> ReplayBufferSamples:
+        """A minibatch of every seed, ``[K, batch_size, ...]``.
+
+        :param learning: ``bool [K]``, the seeds that learn from it (default: all). Any other
+            seed draws nothing: its rows are all its latest episode, to be thrown away.
+        """
+        return self._get_samples(self._draw(batch_size, learning))
 
     def sample_sparse(
         self,
@@ -474,13 +503,14 @@ class LearnerReplayBuffer(BaseBuffer):
         max_fraction: float = 1.0,
         observations: bool = True,
         next_observations: bool = True,
+        learning: np.ndarray | None = None,
     ) -> ReplayBufferSamples:
         """The minibatch :meth:`sample` would give (the same draws), with ``observations`` and
         ``next_observations`` (those asked for) as :class:`SparseInputs` where they hold at
         most ``max_fraction`` of the dense values (at 1.0, always), and as the dense
         ``[K, B, n]`` tensor otherwise (always dense at the last step, where there is no next
         input)."""
-        slots = self._draw(batch_size)
+        slots = self._draw(batch_size, learning)
         memory, layout = self.memory, self.layout
         obs = memory.sparse_inputs(layout, slots, max_fraction) if observations else None
         if obs is None:
@@ -492,9 +522,16 @@ class LearnerReplayBuffer(BaseBuffer):
                 next_obs = self.to_torch(memory.inputs(self.next_layout, slots))
         return self._get_samples(slots, obs, next_obs)
 
-    def _draw(self, batch_size: int) -> np.ndarray:
-        size = self.size()
-        return np.stack([rng.integers(0, size, size=batch_size) for rng in self.rngs])
+    def _draw(self, batch_size: int, learning: np.ndarray | None = None) -> np.ndarray:
+        """Each seed's slots ``[K, B]``: uniform over its window, drawn from its own generator
+        (a seed not ``learning`` draws nothing and gets its latest episode's slot)."""
+        memory = self.memory
+        draws = np.full((memory.n_seeds, batch_size), -1, dtype=np.int64)
+        for k, rng in enumerate(self.rngs):
+            if learning is None or learning[k]:
+                draws[k] = rng.integers(0, memory.sizes[k], size=batch_size)
+        latest = (memory.pos - 1) % memory.capacity
+        return np.where(draws >= 0, memory.window_slots(draws), latest)
 
     def to_torch(self, array: np.ndarray, copy: bool = True) -> th.Tensor:
         """Never copies: every array of a sample is built fresh for that sample."""

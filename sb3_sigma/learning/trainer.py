@@ -82,10 +82,11 @@ class Trainer:
         K = len(self.seeds)
         if len(set(self.seeds)) < K:
             raise ConfigError(f"seeds {self.seeds} name a seed twice; name each once")
-        if K > 1 and config.force_policy:
+        if K > 1 and config.trains_alone:
             raise ConfigError(
-                f"{flag('force_policy')} trains one seed per process; give one --seed (a sweep "
-                "runs forced configurations one seed per process)"
+                f"{flag('force_policy')} with --optimizer {config.optimizer} trains one seed per "
+                "process (the optimizer's step count is shared by a batch's seeds, whose forcing "
+                "phases end apart); give one --seed, or use --optimizer rmsprop"
             )
         if config.device != "cpu" and not th.cuda.is_available():
             raise ConfigError(f"--device {config.device}: torch sees no GPU here; use --device cpu")
@@ -117,13 +118,17 @@ class Trainer:
         sample_rows_batch(np.broadcast_to(problem.b0, (K, problem.n_states)), self.env_rngs)
         self.optimum = known_optimum(problem, h, config.optimum)
         self.iteration = 0
-        self.force_ended_at: int | None = None if self.forced else 0
-        self.force_reached: bool | None = None
+        #: per seed, the iteration its forcing phase ended (``None``: it goes on; unforced: 0)
+        self.force_ended_at: list[int | None] = [None if self.forced else 0] * K
+        self.force_reached: list[bool | None] = [None] * K
+        #: per seed, whether it reached the end of its budget (its results.json is written)
+        self.finished = [False] * K
+        self.results: list[dict | None] = [None] * K
         #: per seed, why it diverged (``""``: it did not) and at which iteration
         self.diverged = [""] * K
         self.diverged_at = [0] * K
         self.loss_sums = np.zeros((K, n, h))
-        self.loss_counts = 0
+        self.loss_counts = np.zeros(K, dtype=np.int64)
         self.history: list[list[dict]] = [[] for _ in range(K)]
 
     @classmethod
@@ -194,8 +199,9 @@ class Trainer:
 
     # ----------------------------------------------------------------------------- one iteration
     @property
-    def forcing(self) -> bool:
-        return self.force_ended_at is None
+    def forcing(self) -> np.ndarray:
+        """Per seed, whether it is still in its forcing phase, ``bool [K]``."""
+        return np.array([ended is None for ended in self.force_ended_at])
 
     @property
     def n_seeds(self) -> int:
@@ -203,8 +209,15 @@ class Trainer:
 
     @property
     def active(self) -> list[int]:
-        """The indices of the seeds that have not diverged."""
-        return [k for k, why in enumerate(self.diverged) if not why]
+        """The indices of the seeds still training: neither diverged nor finished."""
+        return [k for k, why in enumerate(self.diverged) if not why and not self.finished[k]]
+
+    def end_of(self, k: int) -> int:
+        """The iteration at which seed ``k`` ends: its budget after its forcing phase (while it
+        is forced, the latest it can end)."""
+        c = self.config
+        ended = self.force_ended_at[k]
+        return c.iterations + (c.force_max_iterations if ended is None else ended)
 
     def run_iteration(self) -> None:
         """Plan, simulate, store and learn one episode of every seed (the five steps of the
@@ -215,8 +228,9 @@ class Trainer:
         """
         h, n = self.config.horizon, self.problem.n_agents
         at = self.iteration + 1
-        since = 0 if self.forcing else self.iteration - self.force_ended_at
-        self.exploration.epsilon = self.config.epsilon_at(since)
+        since = [0 if ended is None else self.iteration - ended for ended in self.force_ended_at]
+        epsilons = [self.config.epsilon_at(iteration) for iteration in since]
+        self.exploration.epsilon = epsilons[0] if len(set(since)) == 1 else np.array(epsilons)
         plan = plan_episode(
             self.problem, self.layouts, self.learners, self.exploration, self.rngs, strict=False
         )
@@ -225,19 +239,19 @@ class Trainer:
         histories, actions, rewards = self._simulate(plan)
         self.memory.add(histories, actions, rewards, plan.sigmas, plan.rule_rows)
         self.iteration += 1
-        if self.memory.size >= self.config.learning_starts:
+        learning = self.memory.sizes >= self.config.learning_starts
+        if learning.any():
             for i in range(n):
                 for t in range(h):
                     learner = self.learners[i][t]
-                    learner.train(self.config.gradient_steps, self.config.batch_size)
+                    learner.train(self.config.gradient_steps, self.config.batch_size, learning)
                     losses = learner.last_losses
-                    finite = np.isfinite(losses)
+                    finite = np.isfinite(losses) | ~learning
                     if not finite.all():
                         why = np.where(finite, "", f"agent {i} at t={t} has a non-finite loss")
                         self._diverge(why, at)
-                        losses = np.where(finite, losses, 0.0)
-                    self.loss_sums[:, i, t] += losses
-            self.loss_counts += 1
+                    self.loss_sums[:, i, t] += np.where(finite & learning, losses, 0.0)
+            self.loss_counts += learning
         if self.iteration % self.config.target_update_interval == 0:
             for chain in self.learners:
                 for learner in chain:
@@ -263,8 +277,9 @@ class Trainer:
             reward, state, joint_observation = transition(
                 problem, state, joint_action, self.env_rngs
             )
-            if self.forcing:
-                reward = np.where(joint_action == self.forced[t], 0.0, -10.0)
+            if self.forced is not None:
+                forced_reward = np.where(joint_action == self.forced[t], 0.0, -10.0)
+                reward = np.where(self.forcing, forced_reward, reward)
             rewards[:, t] = reward * self.config.reward_scale
             observations = np.unravel_index(joint_observation, problem.n_observations)
             for i in range(n):
@@ -302,10 +317,11 @@ class Trainer:
         """Seed ``k``'s greedy joint policy, ``rules[t][i]``."""
         return self.greedy_plan().seed_rules(k)
 
-    def evaluate(self, episodes: int) -> list[dict | None]:
-        """Exact value and simulated mean of every seed's greedy joint policy (``None`` for a
-        seed that diverged); seed s's episodes are drawn from ``default_rng([s, iteration])``."""
-        active = self.active
+    def evaluate(self, episodes: int, seeds: Sequence[int] | None = None) -> list[dict | None]:
+        """Exact value and simulated mean of the greedy joint policy of every seed still
+        training, or of ``seeds`` (indices; ``None`` for any other seed); seed s's episodes are
+        drawn from ``default_rng([s, iteration])``."""
+        active = self.active if seeds is None else list(seeds)
         plan = self.greedy_plan()
         policies = [[rule[active] for rule in joint] for joint in plan.rules]
         rngs = [np.random.default_rng([self.seeds[k], self.iteration]) for k in active]
@@ -316,14 +332,21 @@ class Trainer:
         return evaluations
 
     def _maybe_end_forcing(self) -> None:
+        """End the forcing phase of every seed whose greedy policy follows the forced one (once
+        its memory holds ``learning_starts`` episodes), or that has been forced for
+        ``force_max_iterations``: its memory restarts with the true reward."""
         c = self.config
-        reached = self.memory.size >= c.learning_starts and reachable_follows(
-            self.problem, self.greedy_policy(), self.forced
-        )
-        if reached or self.iteration >= c.force_max_iterations:
-            self.force_ended_at = self.iteration
-            self.force_reached = reached
-            self.memory.clear()
+        plan, ended = None, []
+        for k in [k for k in self.active if self.force_ended_at[k] is None]:
+            reached = False
+            if self.memory.sizes[k] >= c.learning_starts:
+                plan = self.greedy_plan() if plan is None else plan
+                reached = reachable_follows(self.problem, plan.seed_rules(k), self.forced)
+            if reached or self.iteration >= c.force_max_iterations:
+                self.force_ended_at[k], self.force_reached[k] = self.iteration, reached
+                ended.append(k)
+        if ended:
+            self.memory.clear(ended)
 
     # ---------------------------------------------------------------------------------- the loop
     def train(self, on_evaluation: EvaluationCallback | None = None) -> list[dict]:
@@ -354,14 +377,15 @@ class Trainer:
             unit="it", dynamic_ncols=True, file=sys.stderr,
         )  # fmt: skip
         try:
-            while self.iteration < self.total_iterations:
+            while self.active and self.iteration < self.total_iterations:
                 self.run_iteration()
                 bar.update(1)
                 for k in [k for k in writers if self.diverged[k]]:
                     writers.pop(k).close()
                 if self.iteration % c.eval_interval == 0:
-                    if self.forcing:
+                    if self.forcing.any():
                         self._maybe_end_forcing()
+                        bar.total = self.total_iterations
                     now = time.time()
                     speed = (self.iteration - tick_iteration) / max(now - tick, 1e-9)
                     tick, tick_iteration = now, self.iteration
@@ -369,6 +393,11 @@ class Trainer:
                     self.folder.write_progress(self.iteration, self.total_iterations, speed)
                     if on_evaluation is not None:
                         on_evaluation(self, evaluations)
+                ending = [k for k in self.active if self.iteration >= self.end_of(k)]
+                if ending and len(ending) < len(self.active):  # the last ones finish below
+                    self.finish(ending)
+                    for k in ending:
+                        writers.pop(k).close()
                 if c.checkpoint_interval and self.iteration % c.checkpoint_interval == 0:
                     self.folder.save_checkpoint(self.state_dict())
         except DivergedError:
@@ -382,7 +411,9 @@ class Trainer:
             for writer in writers.values():
                 writer.flush()
                 writer.close()
-        results = self.finish() if self.active else []
+        if self.active:
+            self.finish(self.active)
+        results = [result for result in self.results if result is not None]
         self.folder.progress.unlink(missing_ok=True)  # it tells how far a run that trains is
         if any(self.diverged):
             seeds = [self.seeds[k] for k, why in enumerate(self.diverged) if why]
@@ -405,17 +436,16 @@ class Trainer:
 
     @property
     def total_iterations(self) -> int:
-        """The budget, plus the forcing phase when there is one."""
+        """The budget, plus the forcing phase when there is one: the iteration at which the
+        last seed still training ends (at most; while a seed is forced, the latest it can)."""
         if self.forced is None:
             return self.config.iterations
-        if self.force_ended_at is None:
-            return self.config.iterations + self.config.force_max_iterations
-        return self.force_ended_at + self.config.iterations
+        return max((self.end_of(k) for k in self.active), default=self.iteration)
 
     def _log_evaluation(self, writers: dict, bar, speed: float) -> list[dict | None]:
         evaluations = self.evaluate(self.config.eval_episodes)
         step = self.iteration
-        means = self.loss_sums / max(self.loss_counts, 1)
+        means = self.loss_sums / np.maximum(self.loss_counts, 1)[:, None, None]
         for k, writer in writers.items():
             result = evaluations[k]
             writer.add_scalar("eval/mean_reward", result["mean_reward"], step)
@@ -425,28 +455,30 @@ class Trainer:
                 writer.add_scalar("eval/optimal", float(result["optimal"]), step)
             writer.add_scalar("time/iterations_per_second", speed, step)
             if self.forced is not None:
-                writer.add_scalar("force/active", float(self.forcing), step)
-            if self.loss_counts:
+                writer.add_scalar("force/active", float(self.forcing[k]), step)
+            if self.loss_counts[k]:
                 for i, chain in enumerate(means[k]):
                     for t, mean in enumerate(chain):
                         writer.add_scalar(f"loss/agent{i}_t{t}", mean, step)
         self.loss_sums[:] = 0.0
-        self.loss_counts = 0
+        self.loss_counts[:] = 0
         for k in self.active:
             self.history[k].append({"iteration": step, **evaluations[k]})
         bar.set_postfix(progress_fields([evaluations[k] for k in self.active], self.n_seeds))
         return evaluations
 
-    def finish(self) -> list[dict]:
-        """Save every running seed's models and final evaluation as its ``results.json`` (a
-        seed whose ``results.json`` of this iteration exists already is left as it is)."""
-        evaluations = self.evaluate(self.config.final_eval_episodes)
-        results = []
-        for k in self.active:
+    def finish(self, seeds: Sequence[int]) -> None:
+        """Save the models and final evaluation of seeds ``seeds`` (indices of running seeds,
+        at the end of their budgets) as their ``results.json`` (:attr:`results`); a seed whose
+        ``results.json`` of this iteration exists already is left as it is. The checkpoint is
+        saved once no seed is left training."""
+        evaluations = self.evaluate(self.config.final_eval_episodes, seeds)
+        for k in seeds:
             run = self.runs[k]
+            self.finished[k] = True
             written = run.read_results()  # by a batch killed while it finished, then resumed
             if written is not None and written.get("iterations") == self.iteration:
-                results.append(written)
+                self.results[k] = written
                 continue
             run.save_models(self.learners, k)
             result = {
@@ -458,14 +490,13 @@ class Trainer:
                 "optimum": self.optimum,
                 "wall_seconds": round(self.wall_seconds, 3),
                 "seeds_in_process": self.n_seeds,
-                "force_phase_iterations": self.force_ended_at if self.forced else None,
+                "force_phase_iterations": self.force_ended_at[k] if self.forced else None,
                 "thesis_budget": is_thesis_budget(self.config),
             }
             run.write_results(result)
-            results.append(result)
-        if self.config.checkpoint_interval:
+            self.results[k] = result
+        if self.config.checkpoint_interval and not self.active:
             self.folder.save_checkpoint(self.state_dict())
-        return results
 
     # --------------------------------------------------------------------- saving and restoring
     def state_dict(self) -> dict:
@@ -475,6 +506,7 @@ class Trainer:
             "seeds": self.seeds,
             "force_ended_at": self.force_ended_at,
             "force_reached": self.force_reached,
+            "finished": self.finished,
             "diverged": self.diverged,
             "diverged_at": self.diverged_at,
             "learners": [[learner.state_dict() for learner in chain] for chain in self.learners],
@@ -495,8 +527,13 @@ class Trainer:
                 "resume the folder it was written in"
             )
         self.iteration = state["iteration"]
-        self.force_ended_at = state["force_ended_at"]
-        self.force_reached = state["force_reached"]
+        self.force_ended_at = _seed_list(state["force_ended_at"], self.n_seeds)
+        self.force_reached = _seed_list(state["force_reached"], self.n_seeds)
+        self.finished = list(state.get("finished", [False] * self.n_seeds))
+        self.results = [
+            run.read_results() if done else None
+            for run, done in zip(self.runs, self.finished, strict=True)
+        ]
         self.diverged, self.diverged_at = list(state["diverged"]), list(state["diverged_at"])
         for chain, saved_chain in zip(self.learners, state["learners"], strict=True):
             for learner, saved in zip(chain, saved_chain, strict=True):
@@ -508,9 +545,15 @@ class Trainer:
             rng.bit_generator.state = saved
         th.set_rng_state(state["torch_rng"])
         self.loss_sums = state["loss_sums"]
-        self.loss_counts = state["loss_counts"]
+        self.loss_counts = np.broadcast_to(state["loss_counts"], (self.n_seeds,)).astype(np.int64)
         self.history = state["history"]
         self._previous_seconds = float(state["wall_seconds"])
+
+
+def _seed_list(saved, n_seeds: int) -> list:
+    """A checkpoint's per-seed list (one value for every seed in checkpoints written before
+    each seed had its own forcing phase)."""
+    return list(saved) if isinstance(saved, list) else [saved] * n_seeds
 
 
 def progress_fields(evaluations: Sequence[dict], n_seeds: int) -> dict[str, str]:
