@@ -464,7 +464,8 @@ class Trainer:
         self.loss_counts[:] = 0
         for k in self.active:
             self.history[k].append({"iteration": step, **evaluations[k]})
-        bar.set_postfix(progress_fields([evaluations[k] for k in self.active], self.n_seeds))
+        running = [evaluations[k] for k in self.active]
+        bar.set_postfix(progress_fields(running, self.n_seeds, sum(self.finished)))
         return evaluations
 
     def finish(self, seeds: Sequence[int]) -> None:
@@ -556,10 +557,10 @@ def _seed_list(saved, n_seeds: int) -> list:
     return list(saved) if isinstance(saved, list) else [saved] * n_seeds
 
 
-def progress_fields(evaluations: Sequence[dict], n_seeds: int) -> dict[str, str]:
+def progress_fields(evaluations: Sequence[dict], n_seeds: int, finished: int = 0) -> dict[str, str]:
     """What the progress bar shows of the latest evaluation: a lone run's simulated mean, exact
-    value, optimality and equilibrium; for a batch how many seeds are optimal now and the best
-    and worst exact values (and how many diverged)."""
+    value, optimality and equilibrium; for a batch how many of the seeds still training are
+    optimal now and the best and worst exact values (and how many finished or diverged)."""
     if n_seeds == 1 and evaluations:
         (result,) = evaluations
         return {
@@ -568,10 +569,12 @@ def progress_fields(evaluations: Sequence[dict], n_seeds: int) -> dict[str, str]
         }  # fmt: skip
     exact = [result["exact_value"] for result in evaluations]
     fields = {
-        "optimal": f"{sum(bool(result['optimal']) for result in evaluations)}/{n_seeds}",
+        "optimal": f"{sum(bool(result['optimal']) for result in evaluations)}/{len(evaluations)}",
         "best": f"{max(exact):.4f}" if exact else "-",
         "worst": f"{min(exact):.4f}" if exact else "-",
     }
-    if len(evaluations) < n_seeds:
-        fields["diverged"] = str(n_seeds - len(evaluations))
+    if finished:
+        fields["finished"] = str(finished)
+    if len(evaluations) + finished < n_seeds:
+        fields["diverged"] = str(n_seeds - len(evaluations) - finished)
     return fields
