@@ -24,6 +24,14 @@ has trained alone. Every seed writes its own run folder, identical to a lone run
 checkpoint: the batch's checkpoint lives in the batch folder (:mod:`sb3_sigma.learning.runs`),
 which ``--resume`` continues. A lone run is K = 1.
 
+**Forced starts in a batch** (thesis section 9.4, ``--force-policy``). Each seed's forcing phase
+ends at its own evaluation (:meth:`Trainer._maybe_end_forcing`), and from then on the seed keeps
+its own clock: its memory window restarts (``EpisodeMemory.clear`` of that seed), its epsilon
+schedule counts from its end of forcing, it is held out of the gradient steps until its window
+holds ``learning_starts`` episodes (``learning`` of ``NextStepDQN.train``), and it finishes
+after its own ``iterations`` (:meth:`Trainer.finish` of that seed), so each seed's numbers are
+still those it has trained alone.
+
 A non-finite loss or Q-value stops the run (:class:`~sb3_sigma.errors.DivergedError`): the last
 checkpoint and the TensorBoard events stay as they were, and ``results.json`` records the
 ``"diverged"`` status. In a batch only that seed stops: its ``results.json`` records it, the
