@@ -10,7 +10,7 @@ from sb3_sigma.core.statistic import sigma_sequence
 from sb3_sigma.errors import ConfigError
 from sb3_sigma.learning.config import RunConfig
 from sb3_sigma.learning.dqn import NextStepDQN
-from sb3_sigma.learning.trainer import Trainer
+from sb3_sigma.learning.trainer import Trainer, progress_fields
 
 THREE_AGENTS = """agents: 3
 discount: 1
@@ -320,3 +320,15 @@ def test_training_reports_its_progress_at_every_evaluation(tmp_path):
     assert trainer.folder.path.name == "b-seeds0-1"
     assert not (tmp_path / "b-s0" / "progress.json").exists()  # the batch's folder has it
     assert trainer.folder.read_progress() is None  # and a finished run none
+
+
+def test_a_batch_progress_bar_tells_finished_seeds_from_diverged_ones():
+    """Of 5 seeds, 2 still training (one optimal), 2 finished their budget, 1 diverged."""
+    running = [
+        {"exact_value": 5.19, "optimal": True},
+        {"exact_value": -6.0, "optimal": False},
+    ]
+    assert progress_fields(running, 5, finished=2) == {
+        "optimal": "1/2", "best": "5.1900", "worst": "-6.0000", "finished": "2", "diverged": "1",
+    }  # fmt: skip
+    assert "diverged" not in progress_fields(running, 4, finished=2)
