@@ -237,8 +237,8 @@ class EpisodeMemory:
     position; their episodes never mix. Each seed's episodes are the window of its ring that
     starts at ``starts[k]`` and holds ``sizes[k]`` episodes: the same for every seed, unless a
     seed forgot its own (:meth:`clear` of some seeds, when their forcing phases end); its j-th
-    episode is in slot ``(starts[k] + j) % capacity``, where a lone run that forgot at the same
-    iteration has it in slot j. Contexts of all seeds share one
+    episode is in slot ``(starts[k] + j) % capacity``, which is all a minibatch draw sees, so a
+    seed draws the same episodes wherever its window starts. Contexts of all seeds share one
     :class:`ContextColumn` per step (slot ``k * capacity + position``), so a value several seeds
     hold (sigma_0 is b0 for all) is stored once, and a minibatch of all seeds is gathered in one
     operation.
