@@ -129,8 +129,7 @@ class Trainer:
         #: per seed, the iteration its forcing phase ended (``None``: it goes on; unforced: 0)
         self.force_ended_at: list[int | None] = [None if self.forced else 0] * K
         self.force_reached: list[bool | None] = [None] * K
-        #: per seed, whether it reached the end of its budget (its results.json is written)
-        self.finished = [False] * K
+        #: per seed, its results.json once it reached the end of its budget (else ``None``)
         self.results: list[dict | None] = [None] * K
         #: per seed, why it diverged (``""``: it did not) and at which iteration
         self.diverged = [""] * K
@@ -216,9 +215,14 @@ class Trainer:
         return len(self.seeds)
 
     @property
+    def finished(self) -> list[bool]:
+        """Per seed, whether it reached the end of its budget (its results.json is written)."""
+        return [result is not None for result in self.results]
+
+    @property
     def active(self) -> list[int]:
         """The indices of the seeds still training: neither diverged nor finished."""
-        return [k for k, why in enumerate(self.diverged) if not why and not self.finished[k]]
+        return [k for k, why in enumerate(self.diverged) if not why and self.results[k] is None]
 
     def end_of(self, k: int) -> int:
         """The iteration at which seed ``k`` ends: its budget after its forcing phase (while it
@@ -484,7 +488,6 @@ class Trainer:
         evaluations = self.evaluate(self.config.final_eval_episodes, seeds)
         for k in seeds:
             run = self.runs[k]
-            self.finished[k] = True
             written = run.read_results()  # by a batch killed while it finished, then resumed
             if written is not None and written.get("iterations") == self.iteration:
                 self.results[k] = written
@@ -538,10 +541,10 @@ class Trainer:
         self.iteration = state["iteration"]
         self.force_ended_at = _seed_list(state["force_ended_at"], self.n_seeds)
         self.force_reached = _seed_list(state["force_reached"], self.n_seeds)
-        self.finished = list(state.get("finished", [False] * self.n_seeds))
+        finished = state.get("finished", [False] * self.n_seeds)
         self.results = [
             run.read_results() if done else None
-            for run, done in zip(self.runs, self.finished, strict=True)
+            for run, done in zip(self.runs, finished, strict=True)
         ]
         self.diverged, self.diverged_at = list(state["diverged"]), list(state["diverged_at"])
         for chain, saved_chain in zip(self.learners, state["learners"], strict=True):
