@@ -32,6 +32,7 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from sb3_sigma.core.histories import aoh_encoding
 from sb3_sigma.core.inputs import InputLayout
+from sb3_sigma.learning.allocator import keep_freed_memory
 from sb3_sigma.learning.dqn import NextStepDQN
 from sb3_sigma.learning.replay import EpisodeMemory, LearnerReplayBuffer
 
@@ -114,6 +115,7 @@ def benchmark_td_step(
     :param supports: distinct sigma rows per seed in the memory.
     """
     th.set_num_threads(1)
+    keep_freed_memory()  # as the trainer does
     rng = np.random.default_rng(0)
     layout = sigma_layout()
     rows = []

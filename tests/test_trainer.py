@@ -1,5 +1,7 @@
 """The lockstep trainer: exact plans, one episode per iteration, lockstep updates, seeding."""
 
+import resource
+
 import numpy as np
 import pytest
 import torch as th
@@ -8,6 +10,7 @@ from sb3_sigma.core.forcing import parse_forced_policy, reachable_follows
 from sb3_sigma.core.problems import dectiger
 from sb3_sigma.core.statistic import sigma_sequence
 from sb3_sigma.errors import ConfigError
+from sb3_sigma.learning.allocator import keep_freed_memory
 from sb3_sigma.learning.config import RunConfig
 from sb3_sigma.learning.dqn import NextStepDQN
 from sb3_sigma.learning.trainer import Trainer, progress_fields
@@ -117,6 +120,23 @@ def test_same_seed_same_numbers(tmp_path):
     for _ in range(30):
         other.run_iteration()
     assert not np.array_equal(other.memory.actions, runs[0].memory.actions)
+
+
+def test_a_trainer_keeps_freed_memory_for_the_next_step(tmp_path):
+    """After a trainer starts, a 64 MB block freed and allocated again (a step's temporaries)
+    comes back without page faults; under glibc's defaults it is mapped anew every time, 16,384
+    faults each."""
+    if not keep_freed_memory():
+        pytest.skip("the C library is not glibc: its allocator is left as it is")
+    Trainer(small(seed=5), tmp_path)
+
+    def faults_of_a_block() -> int:
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        th.ones(2**24)  # 64 MB, every page written, then freed
+        return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+    faults = [faults_of_a_block() for _ in range(6)]
+    assert max(faults[2:]) < 1_000, faults  # the first blocks grow the heap to hold one
 
 
 def test_three_agents_any_problem_file(tmp_path):

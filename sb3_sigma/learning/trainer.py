@@ -55,6 +55,7 @@ from ..core.histories import extend_aoh
 from ..core.problems import load_problem
 from ..core.simulate import sample_rows_batch, transition
 from ..errors import ConfigError, DivergedError, RunError
+from .allocator import keep_freed_memory
 from .config import RunConfig, flag, is_thesis_budget
 from .exploration import Exploration
 from .footprint import check_run_size
@@ -106,6 +107,7 @@ class Trainer:
         problem = load_problem(config.problem, config.discount)
         check_run_size(problem, config, n_seeds=K)
         th.set_num_threads(config.torch_threads)
+        keep_freed_memory()
         self.problem = problem
         try:
             self.forced = (
