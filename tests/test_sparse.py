@@ -266,6 +266,36 @@ def test_lazy_rmsprop_is_torch_rmsprop_with_untouched_columns():
     fresh.load_state_dict(lazy_state)  # a standard torch RMSprop state
 
 
+def test_lazy_rmsprop_on_columns_stepped_every_time_is_torchs_bitwise():
+    """Columns with a gradient at every step (no missed decays) take exactly torch's update,
+    whether the step gathers their weights or is handed them (and their gradient as rows)."""
+    K, n_out, n_in, width = 2, 5, 12, 4
+    rng = np.random.default_rng(3)
+    start = th.from_numpy(rng.standard_normal((K, n_out, n_in)).astype(np.float32))
+    columns = th.tensor([[0, 3, 5, 7], [1, 2, 8, 11]])
+    plain = th.nn.Parameter(start.clone())
+    dense_opt = th.optim.RMSprop([plain], lr=0.01, alpha=0.9)
+    lazy = [column_major_(th.nn.Parameter(start.clone())) for _ in range(2)]
+    lazy_opts = [LazyRMSprop([w], lazy=[w], lr=0.01, alpha=0.9) for w in lazy]
+    for _ in range(30):
+        grad = th.from_numpy(rng.standard_normal((K, width, n_out)).astype(np.float32))
+        full = th.zeros(K, n_out, n_in)
+        full.scatter_(2, columns.unsqueeze(1).expand(-1, n_out, -1), grad.transpose(1, 2))
+        plain.grad = full
+        dense_opt.step()
+        lazy_opts[0].set_column_grad(lazy[0], columns, grad.transpose(1, 2).contiguous())
+        current = lazy[1].detach().gather(2, columns.unsqueeze(1).expand(-1, n_out, -1))
+        lazy_opts[1].set_column_grad(lazy[1], columns, grad.transpose(1, 2), weight=current)
+        for optimizer in lazy_opts:
+            optimizer.step()
+    touched = columns.unsqueeze(1).expand(-1, n_out, -1)
+    square_avg = dense_opt.state_dict()["state"][0]["square_avg"]
+    for w, optimizer in zip(lazy, lazy_opts, strict=True):
+        assert th.equal(w.detach().gather(2, touched), plain.detach().gather(2, touched))
+        v = optimizer.state_dict()["state"][0]["square_avg"]
+        assert th.equal(v.gather(2, touched), square_avg.gather(2, touched))
+
+
 def test_a_seed_held_out_of_lazy_steps_is_as_if_it_never_took_them():
     """Seed 1 sits out steps 20-39 (a forced start waiting for its memory) while seeds 0 and 2
     step: every seed's weights and square averages are those of torch's RMSprop on that seed

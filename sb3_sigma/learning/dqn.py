@@ -256,11 +256,13 @@ class NextStepDQN(DQN):
                     else:
                         next_q = next_q.max(dim=2)[0]
                     target = batch.rewards + (1 - batch.dones) * self.gamma * next_q[..., None]
-            columns = None
+            rows = None  # the first weight's rows on the sparse minibatch's columns
             if isinstance(batch.observations, SparseInputs):
-                columns = batch.observations.all_columns
-                weight = self.q_net.first_columns(columns).requires_grad_()
-                q_all = self.q_net.sparse_forward(batch.observations, weight)
+                rows = self.q_net.first_layer_rows(batch.observations)
+                for part in rows:
+                    if part is not None:
+                        part.requires_grad_()
+                q_all = self.q_net.sparse_forward(batch.observations, rows)
             else:
                 q_all = self.q_values(batch.observations)
             q = th.gather(q_all, dim=2, index=batch.actions.long())
@@ -274,11 +276,11 @@ class NextStepDQN(DQN):
             loss.backward()
             if math.isfinite(self.max_grad_norm):
                 parameters = list(self.policy.q_net.parameters())
-                if columns is not None:  # the first weight's gradient is on its columns only
-                    parameters[0] = weight
+                if rows is not None:  # the first weight's gradient is on its rows only
+                    parameters[:1] = [part for part in rows if part is not None]
                 clip_grad_norm_per_seed_(parameters, self.max_grad_norm)
-            if columns is not None:
-                self._set_first_layer_grad(first.weight, columns, weight.grad, batch.observations)
+            if rows is not None:
+                self._set_first_layer_grad(first.weight, batch.observations, rows)
             self.policy.optimizer.step()
             losses.append(per_seed)
         if held is not None:
@@ -295,17 +297,29 @@ class NextStepDQN(DQN):
         self.last_loss = float(self.last_losses[0] if n_seeds == 1 else self.last_losses.mean())
 
     def _set_first_layer_grad(
-        self, parameter: th.Tensor, columns: th.Tensor, grad: th.Tensor, inputs: SparseInputs
+        self,
+        parameter: th.Tensor,
+        inputs: SparseInputs,
+        rows: tuple[th.Tensor, th.Tensor | None],
     ) -> None:
-        """Hand the first weight's gradient on ``columns`` to the optimizer: as column gradients
-        to :class:`LazyRMSprop`, else scattered into a dense gradient."""
+        """Hand the first weight's gradient on the columns of ``inputs`` (the gradients of its
+        ``rows``, see :meth:`~sb3_sigma.learning.seed_batch.SeedBatchedQNetwork.first_layer_rows`)
+        to the optimizer: as column gradients to :class:`LazyRMSprop`, with the rows as the
+        weight's current values there, else scattered into a dense gradient."""
         optimizer = self.policy.optimizer
+        parts = [(inputs.columns, inputs.valid, rows[0])]
+        if inputs.shared is not None:
+            parts.append((inputs.shared.columns, inputs.shared.valid, rows[1]))
         if isinstance(optimizer, LazyRMSprop):
-            optimizer.set_column_grad(parameter, columns, grad, inputs.all_valid)
-        else:
-            dense = th.zeros_like(parameter)
+            for columns, valid, part in parts:
+                grad, weight = part.grad.transpose(1, 2), part.detach().transpose(1, 2)
+                optimizer.set_column_grad(parameter, columns, grad, valid, weight)
+            return
+        dense = th.zeros_like(parameter)
+        for columns, _, part in parts:
+            grad = part.grad.transpose(1, 2)
             dense.scatter_(2, columns.unsqueeze(1).expand_as(grad), grad)
-            parameter.grad = dense
+        parameter.grad = dense
 
     @th.no_grad()
     def history_q_values(self, history_features: th.Tensor, context: th.Tensor) -> th.Tensor:

@@ -7,7 +7,8 @@ of seed k's minibatch has a zero gradient, and dense RMSprop (no momentum, not c
 decay) then only decays its square average, ``v <- alpha v``, and leaves the weight where it is
 (``w - lr * 0 / (sqrt(v) + eps) = w``). :class:`LazyRMSprop` records, per seed and column, the
 step at which ``v`` was last brought up to date and applies the ``k`` missed decays at once,
-``v <- alpha^k v``, when the column next has a gradient, or to a copy when the state is read
+``v <- alpha^k v``: with the step's own decay (``alpha^(k+1)``, one factor) when the column
+next has a gradient, or to a copy when the state is read
 (:meth:`LazyRMSprop.state_dict`, which is what saving and exporting a seed call; checkpoints
 keep the decays pending, :meth:`LazyRMSprop.pending_state_dict`), so what is read is always
 torch RMSprop's state to float rounding (``alpha^k`` is one rounding where the dense optimizer
@@ -43,7 +44,7 @@ class LazyRMSprop(th.optim.RMSprop):
         super().__init__(params, **kwargs)
         self._lazy: dict[th.Tensor, th.Tensor] = {}  # parameter -> last up-to-date step [K, in]
         self._group_of: dict[th.Tensor, dict] = {}
-        self._column_grads: dict[th.Tensor, tuple[th.Tensor, th.Tensor, th.Tensor | None]] = {}
+        self._column_grads: dict[th.Tensor, list[tuple]] = {}  # parameter -> its parts
         for parameter in lazy:
             group = next((g for g in self.param_groups if _holds(g, parameter)), None)
             if group is None:
@@ -69,19 +70,25 @@ class LazyRMSprop(th.optim.RMSprop):
         columns: th.Tensor,
         grad: th.Tensor,
         valid: th.Tensor | None = None,
+        weight: th.Tensor | None = None,
     ) -> None:
         """Give the next :meth:`step` the gradient of ``parameter`` on some columns only; every
-        other column's gradient is zero. ``parameter.grad`` must then be ``None``.
+        other column's gradient is zero. ``parameter.grad`` must then be ``None``. Called again
+        before the step, it adds another part: its columns must differ from the other parts'
+        (per seed), and all parts make one step.
 
         :param parameter: a lazy parameter ``[K, out, in]``.
         :param columns: per seed, distinct column indices, ``int64 [K, M]``.
-        :param grad: the gradient on those columns, ``[K, out, M]``.
+        :param grad: the gradient on those columns, ``[K, out, M]``; fastest as the transposed
+            view of rows ``[K, M, out]``, the parameter's own layout.
         :param valid: ``bool [K, M]``: false marks a padding column, whose gradient must be zero
             and which is left untouched (``None``: all are valid).
+        :param weight: the parameter's current values on those columns, ``[K, out, M]`` (laid
+            out as ``grad``), which the step then need not gather; it is overwritten.
         """
         if parameter not in self._lazy:
             raise ValueError("not a lazy parameter of this optimizer")
-        self._column_grads[parameter] = (columns, grad, valid)
+        self._column_grads.setdefault(parameter, []).append((columns, grad, valid, weight))
 
     @th.no_grad()
     def step(self, closure=None):
@@ -96,8 +103,8 @@ class LazyRMSprop(th.optim.RMSprop):
                 raise ValueError("a lazy parameter has both a dense and a column gradient")
             self._flush(parameter)
         column_grads, self._column_grads = self._column_grads, {}
-        for parameter, (columns, grad, valid) in column_grads.items():
-            self._column_step(parameter, columns, grad, valid)
+        for parameter, parts in column_grads.items():
+            self._column_step(parameter, parts)
         super().step()
         for parameter in dense_lazy:
             self._lazy[parameter].fill_(self._clock(parameter))
@@ -116,36 +123,35 @@ class LazyRMSprop(th.optim.RMSprop):
         state = self.state.get(parameter)  # not self.state[...]: that would add an empty state
         return int(state["step"]) if state else 0
 
-    def _column_step(
-        self,
-        parameter: th.Tensor,
-        columns: th.Tensor,
-        grad: th.Tensor,
-        valid: th.Tensor | None,
-    ) -> None:
+    def _column_step(self, parameter: th.Tensor, parts: list[tuple]) -> None:
         group = self._group_of[parameter]
         alpha, eps, lr = group["alpha"], group["eps"], group["lr"]
         state = self._state(parameter)
-        clock, last = int(state["step"]), self._lazy[parameter]
+        clock, last = int(state["step"]), self._lazy[parameter].view(-1)
         K, n_out, n_in = parameter.shape
-        # Seed k's column c is row k * in + c of the [K * in, out] view (column-major storage).
-        rows = (th.arange(K).unsqueeze(1) * n_in + columns).reshape(-1)
-        grad = grad.transpose(1, 2).reshape(-1, n_out)
-        if valid is not None:  # padding columns are not visited at all
-            keep = valid.reshape(-1).nonzero().squeeze(1)
-            rows, grad = rows.index_select(0, keep), grad.index_select(0, keep)
-        if group["maximize"]:
-            grad = -grad
-        square_avg, weight = _rows(state["square_avg"]), _rows(parameter)
-        last = last.view(-1)
-        v = square_avg.index_select(0, rows)
-        v.mul_(_decay(alpha, clock - last.index_select(0, rows), v.dtype).unsqueeze(1))
-        v.mul_(alpha).addcmul_(grad, grad, value=1 - alpha)  # torch's update from here on
-        w = weight.index_select(0, rows)
-        w.addcdiv_(grad, v.sqrt().add_(eps), value=-lr)
-        square_avg.index_copy_(0, rows, v)
-        weight.index_copy_(0, rows, w)
-        last.index_fill_(0, rows, clock + 1)
+        square_avg, weights = _rows(state["square_avg"]), _rows(parameter)
+        for columns, grad, valid, weight in parts:
+            # Seed k's column c is row k * in + c of the [K * in, out] view (column-major).
+            rows = (th.arange(K).unsqueeze(1) * n_in + columns).reshape(-1)
+            grad = grad.transpose(1, 2).reshape(-1, n_out)
+            w = None if weight is None else weight.transpose(1, 2).reshape(-1, n_out)
+            if valid is not None and not bool(valid.all()):  # padding columns: not visited
+                keep = valid.reshape(-1).nonzero().squeeze(1)
+                rows, grad = rows.index_select(0, keep), grad.index_select(0, keep)
+                w = None if w is None else w.index_select(0, keep)
+            if w is None:
+                w = weights.index_select(0, rows)
+            if group["maximize"]:
+                grad = -grad
+            v = square_avg.index_select(0, rows)
+            # the missed decays and this step's in one factor, alpha ** (lag + 1); with no lag
+            # it is alpha, and from here on this is torch's update
+            v.mul_(_decay(alpha, clock + 1 - last.index_select(0, rows), v.dtype).unsqueeze(1))
+            v.addcmul_(grad, grad, value=1 - alpha)
+            w.addcdiv_(grad, v.sqrt().add_(eps), value=-lr)
+            square_avg.index_copy_(0, rows, v)
+            weights.index_copy_(0, rows, w)
+            last.index_fill_(0, rows, clock + 1)
         state["step"] += 1
 
     def _flush(self, parameter: th.Tensor) -> None:

@@ -167,36 +167,56 @@ class SeedBatchedQNetwork(BasePolicy):
             columns = self.layers[j](columns)
         return columns
 
-    def first_columns(self, columns: th.Tensor) -> th.Tensor:
+    def first_rows(self, columns: th.Tensor) -> th.Tensor:
         """The first layer's weight on each seed's ``columns`` (``int64 [K, M]``), a detached
-        copy ``[K, out, M]``."""
+        copy as rows ``[K, M, out]`` (row m: the weight of input ``columns[k, m]``)."""
         weight = self.layers[0].weight.detach()
         K, n_out, n_in = weight.shape
         transposed = weight.transpose(1, 2)
         if not transposed.is_contiguous():
-            return weight.gather(2, columns.unsqueeze(1).expand(-1, n_out, -1))
+            return weight.gather(2, columns.unsqueeze(1).expand(-1, n_out, -1)).transpose(1, 2)
         rows = (th.arange(K).unsqueeze(1) * n_in + columns).reshape(-1)
-        picked = transposed.view(-1, n_out).index_select(0, rows)  # column-major: one row each
-        return picked.view(K, -1, n_out).transpose(1, 2)
+        return transposed.view(-1, n_out).index_select(0, rows).view(K, -1, n_out)
 
-    def sparse_forward(self, inputs: SparseInputs, weight: th.Tensor | None = None) -> th.Tensor:
+    def first_columns(self, columns: th.Tensor) -> th.Tensor:
+        """:meth:`first_rows` as columns, ``[K, out, M]`` (a transposed view)."""
+        return self.first_rows(columns).transpose(1, 2)
+
+    def first_layer_rows(self, inputs: SparseInputs) -> tuple[th.Tensor, th.Tensor | None]:
+        """The first layer's weight rows (:meth:`first_rows`) on the rows' own columns of
+        ``inputs`` and on their shared contexts' columns (``None`` without a shared part): what
+        :meth:`sparse_forward` multiplies."""
+        shared = inputs.shared
+        return self.first_rows(inputs.columns), (
+            None if shared is None else self.first_rows(shared.columns)
+        )
+
+    def sparse_forward(
+        self,
+        inputs: SparseInputs,
+        weights: tuple[th.Tensor, th.Tensor | None] | None = None,
+    ) -> th.Tensor:
         """Q-values ``[K, B, A]`` of :class:`~sb3_sigma.learning.replay.SparseInputs`: the dense
         network's, with the first layer multiplying only each seed's touched columns, and each
         distinct shared context once.
 
+        The first layer works on weight rows, ``x^T W^T`` (``[K, B, M] @ [K, M, out]``), so
+        that autograd forms each part's weight gradient directly as rows ``[K, M, out]``, the
+        layout the lazy RMSprop steps (one contiguous row per column of the weight).
+
         :param inputs: the minibatch.
-        :param weight: the first layer's weight on ``inputs.all_columns`` (:meth:`first_columns`);
-            pass a leaf that requires grad to get the weight's gradient on those columns only.
+        :param weights: the first layer's weight rows on the own and the shared columns
+            (:meth:`first_layer_rows`); pass leaves that require grad to get the weight's
+            gradient on those columns only.
         """
-        if weight is None:
-            weight = self.first_columns(inputs.all_columns)
-        own = inputs.columns.shape[1]
-        hidden = th.baddbmm(self.layers[0].bias.unsqueeze(2), weight[:, :, :own], inputs.values)
+        own, shared = self.first_layer_rows(inputs) if weights is None else weights
+        bias = self.layers[0].bias.unsqueeze(1)
+        hidden = th.baddbmm(bias, inputs.values.transpose(1, 2), own)  # [K, B, out]
         if inputs.shared is not None:
-            contexts = th.bmm(weight[:, :, own:], inputs.shared.values)  # [K, out, D]
-            picks = inputs.pick.unsqueeze(1).expand(-1, hidden.shape[1], -1)
-            hidden = hidden + contexts.gather(2, picks)
-        return self.column_forward(hidden, 1).transpose(1, 2)
+            contexts = th.bmm(inputs.shared.values.transpose(1, 2), shared)  # [K, D, out]
+            picks = inputs.pick.unsqueeze(2).expand(-1, -1, hidden.shape[2])
+            hidden = hidden + contexts.gather(1, picks)
+        return self.column_forward(hidden.transpose(1, 2), 1).transpose(1, 2)
 
     def history_q_values(
         self, history_features: th.Tensor, context: th.Tensor, sparse_context: bool = False
