@@ -15,7 +15,12 @@ from stable_baselines3 import DQN
 
 from sb3_sigma.learning.config import RunConfig
 from sb3_sigma.learning.dqn import SPARSE_MIN_HIDDEN, SPARSE_MIN_INPUTS, NextStepDQN, SeedsHeldOut
-from sb3_sigma.learning.lazy_rmsprop import LazyRMSprop, column_major_, is_column_major
+from sb3_sigma.learning.lazy_rmsprop import (
+    LazyRMSprop,
+    column_major_,
+    column_span,
+    is_column_major,
+)
 from sb3_sigma.learning.replay import EpisodeMemory
 from sb3_sigma.learning.trainer import Trainer
 
@@ -266,13 +271,20 @@ def test_lazy_rmsprop_is_torch_rmsprop_with_untouched_columns():
     fresh.load_state_dict(lazy_state)  # a standard torch RMSprop state
 
 
-def test_lazy_rmsprop_on_columns_stepped_every_time_is_torchs_bitwise():
+@pytest.mark.parametrize(
+    "columns",
+    [[[0, 3, 5, 7], [1, 2, 8, 11]], [[2, 3, 4, 5], [2, 3, 4, 5]]],
+    ids=["gathered", "one-range"],  # one range for every seed: stepped in place, as views
+)
+def test_lazy_rmsprop_on_columns_stepped_every_time_is_torchs_bitwise(columns):
     """Columns with a gradient at every step (no missed decays) take exactly torch's update,
     whether the step gathers their weights or is handed them (and their gradient as rows)."""
-    K, n_out, n_in, width = 2, 5, 12, 4
+    K, n_out, n_in = 2, 5, 12
+    columns = th.tensor(columns)
+    assert (column_span(columns) is not None) == (columns[0, 0] == columns[1, 0])
+    width = columns.shape[1]
     rng = np.random.default_rng(3)
     start = th.from_numpy(rng.standard_normal((K, n_out, n_in)).astype(np.float32))
-    columns = th.tensor([[0, 3, 5, 7], [1, 2, 8, 11]])
     plain = th.nn.Parameter(start.clone())
     dense_opt = th.optim.RMSprop([plain], lr=0.01, alpha=0.9)
     lazy = [column_major_(th.nn.Parameter(start.clone())) for _ in range(2)]
@@ -288,12 +300,10 @@ def test_lazy_rmsprop_on_columns_stepped_every_time_is_torchs_bitwise():
         lazy_opts[1].set_column_grad(lazy[1], columns, grad.transpose(1, 2), weight=current)
         for optimizer in lazy_opts:
             optimizer.step()
-    touched = columns.unsqueeze(1).expand(-1, n_out, -1)
     square_avg = dense_opt.state_dict()["state"][0]["square_avg"]
     for w, optimizer in zip(lazy, lazy_opts, strict=True):
-        assert th.equal(w.detach().gather(2, touched), plain.detach().gather(2, touched))
-        v = optimizer.state_dict()["state"][0]["square_avg"]
-        assert th.equal(v.gather(2, touched), square_avg.gather(2, touched))
+        assert th.equal(w.detach(), plain.detach())  # untouched columns never moved
+        assert th.equal(optimizer.state_dict()["state"][0]["square_avg"], square_avg)
 
 
 def test_a_seed_held_out_of_lazy_steps_is_as_if_it_never_took_them():

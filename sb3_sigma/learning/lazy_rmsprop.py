@@ -131,6 +131,10 @@ class LazyRMSprop(th.optim.RMSprop):
         K, n_out, n_in = parameter.shape
         square_avg, weights = _rows(state["square_avg"]), _rows(parameter)
         for columns, grad, valid, weight in parts:
+            span = column_span(columns, valid)
+            if span is not None:  # every column of one range, stepped in place
+                self._span_step(parameter, span, grad, group, clock)
+                continue
             # Seed k's column c is row k * in + c of the [K * in, out] view (column-major).
             rows = (th.arange(K).unsqueeze(1) * n_in + columns).reshape(-1)
             grad = grad.transpose(1, 2).reshape(-1, n_out)
@@ -153,6 +157,24 @@ class LazyRMSprop(th.optim.RMSprop):
             weights.index_copy_(0, rows, w)
             last.index_fill_(0, rows, clock + 1)
         state["step"] += 1
+
+    def _span_step(
+        self, parameter: th.Tensor, span: slice, grad: th.Tensor, group: dict, clock: int
+    ) -> None:
+        """:meth:`_column_step` of one part whose columns are ``span`` for every seed, all
+        valid (a sigma stored dense, copied whole): the same update on views of the weight and
+        its square average, with nothing gathered or written back."""
+        alpha, eps, lr = group["alpha"], group["eps"], group["lr"]
+        v = self.state[parameter]["square_avg"].transpose(1, 2)[:, span]  # [K, M, out]
+        w = parameter.detach().transpose(1, 2)[:, span]
+        grad = grad.transpose(1, 2)
+        if group["maximize"]:
+            grad = -grad
+        last = self._lazy[parameter][:, span]
+        v.mul_(_decay(alpha, clock + 1 - last, v.dtype).unsqueeze(2))  # as in _column_step
+        v.addcmul_(grad, grad, value=1 - alpha)
+        w.addcdiv_(grad, v.sqrt().add_(eps), value=-lr)
+        last.fill_(clock + 1)
 
     def _flush(self, parameter: th.Tensor) -> None:
         """Apply every missed decay of ``parameter`` (its state is then torch RMSprop's)."""
@@ -225,6 +247,17 @@ class LazyRMSprop(th.optim.RMSprop):
         super().load_state_dict(state["optimizer"])
         for last, saved in zip(self._lazy.values(), state["last"], strict=True):
             last.copy_(saved)
+
+
+def column_span(columns: th.Tensor, valid: th.Tensor | None = None) -> slice | None:
+    """``slice(start, stop)`` when every seed's ``columns`` (``int64 [K, M]``) are exactly
+    ``start, ..., stop - 1`` and all valid, else ``None``: then their rows of a column-major
+    weight are a view, with nothing to gather."""
+    if columns.shape[1] == 0 or (valid is not None and not bool(valid.all())):
+        return None
+    start = int(columns[0, 0])
+    expected = th.arange(start, start + columns.shape[1], dtype=columns.dtype)
+    return slice(start, start + columns.shape[1]) if bool((columns == expected).all()) else None
 
 
 def column_major_(parameter: nn.Parameter) -> nn.Parameter:

@@ -39,6 +39,7 @@ from stable_baselines3.dqn.policies import DQNPolicy
 from torch import nn
 
 from .config import WEIGHT_INITS
+from .lazy_rmsprop import column_span
 
 if TYPE_CHECKING:
     from .replay import SparseInputs
@@ -168,13 +169,18 @@ class SeedBatchedQNetwork(BasePolicy):
         return columns
 
     def first_rows(self, columns: th.Tensor) -> th.Tensor:
-        """The first layer's weight on each seed's ``columns`` (``int64 [K, M]``), a detached
-        copy as rows ``[K, M, out]`` (row m: the weight of input ``columns[k, m]``)."""
+        """The first layer's weight on each seed's ``columns`` (``int64 [K, M]``), detached, as
+        rows ``[K, M, out]`` (row m: the weight of input ``columns[k, m]``): a copy, or a view
+        of the weight when the columns are one range for every seed (a whole context part);
+        read-only either way."""
         weight = self.layers[0].weight.detach()
         K, n_out, n_in = weight.shape
         transposed = weight.transpose(1, 2)
         if not transposed.is_contiguous():
             return weight.gather(2, columns.unsqueeze(1).expand(-1, n_out, -1)).transpose(1, 2)
+        span = column_span(columns)
+        if span is not None:
+            return transposed[:, span]
         rows = (th.arange(K).unsqueeze(1) * n_in + columns).reshape(-1)
         return transposed.view(-1, n_out).index_select(0, rows).view(K, -1, n_out)
 
