@@ -125,15 +125,17 @@ class LazyRMSprop(th.optim.RMSprop):
 
     def _column_step(self, parameter: th.Tensor, parts: list[tuple]) -> None:
         group = self._group_of[parameter]
-        alpha, eps, lr = group["alpha"], group["eps"], group["lr"]
         state = self._state(parameter)
-        clock, last = int(state["step"]), self._lazy[parameter].view(-1)
+        clock, last = int(state["step"]), self._lazy[parameter]
         K, n_out, n_in = parameter.shape
-        square_avg, weights = _rows(state["square_avg"]), _rows(parameter)
+        square_avg, weights, flat_last = _rows(state["square_avg"]), _rows(parameter), last.view(-1)
         for columns, grad, valid, weight in parts:
             span = column_span(columns, valid)
-            if span is not None:  # every column of one range, stepped in place
-                self._span_step(parameter, span, grad, group, clock)
+            if span is not None:  # one range of columns for every seed: stepped in place
+                v = state["square_avg"].transpose(1, 2)[:, span]  # views [K, M, out]
+                w = parameter.detach().transpose(1, 2)[:, span]
+                _update(v, w, grad.transpose(1, 2), clock - last[:, span], group)
+                last[:, span] = clock + 1
                 continue
             # Seed k's column c is row k * in + c of the [K * in, out] view (column-major).
             rows = (th.arange(K).unsqueeze(1) * n_in + columns).reshape(-1)
@@ -143,38 +145,13 @@ class LazyRMSprop(th.optim.RMSprop):
                 keep = valid.reshape(-1).nonzero().squeeze(1)
                 rows, grad = rows.index_select(0, keep), grad.index_select(0, keep)
                 w = None if w is None else w.index_select(0, keep)
-            if w is None:
-                w = weights.index_select(0, rows)
-            if group["maximize"]:
-                grad = -grad
+            w = weights.index_select(0, rows) if w is None else w
             v = square_avg.index_select(0, rows)
-            # the missed decays and this step's in one factor, alpha ** (lag + 1); with no lag
-            # it is alpha, and from here on this is torch's update
-            v.mul_(_decay(alpha, clock + 1 - last.index_select(0, rows), v.dtype).unsqueeze(1))
-            v.addcmul_(grad, grad, value=1 - alpha)
-            w.addcdiv_(grad, v.sqrt().add_(eps), value=-lr)
+            _update(v, w, grad, clock - flat_last.index_select(0, rows), group)
             square_avg.index_copy_(0, rows, v)
             weights.index_copy_(0, rows, w)
-            last.index_fill_(0, rows, clock + 1)
+            flat_last.index_fill_(0, rows, clock + 1)
         state["step"] += 1
-
-    def _span_step(
-        self, parameter: th.Tensor, span: slice, grad: th.Tensor, group: dict, clock: int
-    ) -> None:
-        """:meth:`_column_step` of one part whose columns are ``span`` for every seed, all
-        valid (a sigma stored dense, copied whole): the same update on views of the weight and
-        its square average, with nothing gathered or written back."""
-        alpha, eps, lr = group["alpha"], group["eps"], group["lr"]
-        v = self.state[parameter]["square_avg"].transpose(1, 2)[:, span]  # [K, M, out]
-        w = parameter.detach().transpose(1, 2)[:, span]
-        grad = grad.transpose(1, 2)
-        if group["maximize"]:
-            grad = -grad
-        last = self._lazy[parameter][:, span]
-        v.mul_(_decay(alpha, clock + 1 - last, v.dtype).unsqueeze(2))  # as in _column_step
-        v.addcmul_(grad, grad, value=1 - alpha)
-        w.addcdiv_(grad, v.sqrt().add_(eps), value=-lr)
-        last.fill_(clock + 1)
 
     def _flush(self, parameter: th.Tensor) -> None:
         """Apply every missed decay of ``parameter`` (its state is then torch RMSprop's)."""
@@ -281,6 +258,18 @@ def _rows(tensor: th.Tensor) -> th.Tensor:
 
 def _holds(group: dict, parameter: th.Tensor) -> bool:
     return any(p is parameter for p in group["params"])
+
+
+def _update(v: th.Tensor, w: th.Tensor, grad: th.Tensor, lag: th.Tensor, group: dict) -> None:
+    """One RMSprop step, in place, of square averages ``v`` and weights ``w`` (rows, ``[..., out]``)
+    whose last ``lag`` decays (``[...]``) were missed: those and this step's decay in one
+    factor, ``alpha ** (lag + 1)`` (with no lag it is alpha), then torch's update."""
+    alpha = group["alpha"]
+    if group["maximize"]:
+        grad = -grad
+    v.mul_(_decay(alpha, lag + 1, v.dtype).unsqueeze(-1))
+    v.addcmul_(grad, grad, value=1 - alpha)
+    w.addcdiv_(grad, v.sqrt().add_(group["eps"]), value=-group["lr"])
 
 
 def _decay(alpha: float, lag: th.Tensor, dtype: th.dtype) -> th.Tensor:
