@@ -636,3 +636,60 @@ def test_a_restart_skips_finished_seeds_and_resumes_batches_as_they_are(tmp_path
         assert results["seeds_in_process"] == (1 if seed == 4 else 2)
     assert runs["a-s2"]["command"][-3:] == ["--resume", str(resumed), "--no-progress"]
     assert runs["a-s0"]["status"] == "finished" and runs["a-s0"]["attempts"] == 1
+
+
+def _tree(folder: Path) -> dict[str, bytes]:
+    return {
+        p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*") if p.is_file()
+    }
+
+
+def test_a_sweep_on_a_fresh_clone_continues_from_the_committed_export(tmp_path, two_sweeps):
+    """Sessions that share only the repository: one exports seeds 0-1; the next, in an empty
+    sweep folder, copies them in with --from-export, runs seed 2 alone and exports all three."""
+    export = tmp_path / "results" / "tiny"
+    assert cli_main(["report", str(two_sweeps["batched"]), "--export", str(export)]) == 0
+    committed = _tree(export)
+    flags = ["--budget", "quick", "--seeds", "3", "--jobs", "1"]
+
+    fresh = tmp_path / "fresh"  # not continued from the export, seeds 0 and 1 unfinished
+    result = run_sweep(two_sweeps["experiment"], *flags, "--out", fresh, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    for seed in (0, 1):
+        (fresh / f"a-s{seed}" / "results.json").unlink()
+    lost = subprocess.run(
+        [sys.executable, "-m", "sb3_sigma.cli", "report", str(fresh), "--export", str(export)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert lost.returncode == 2 and "Traceback" not in lost.stderr
+    assert "holds finished runs" in lost.stderr and "a-s0, a-s1" in lost.stderr
+    assert "--from-export" in lost.stderr and len(lost.stderr.strip().splitlines()) == 1
+    assert _tree(export) == committed
+
+    other = run_sweep(two_sweeps["experiment"], *flags, "--out", tmp_path / "other",
+                      "--from-export", export, "--set", "iterations=300", cwd=tmp_path)  # fmt: skip
+    assert other.returncode == 2 and "made with other settings" in other.stderr
+    assert not list((tmp_path / "other").glob("a-s*"))
+
+    out = tmp_path / "next"
+    result = run_sweep(two_sweeps["experiment"], *flags, "--out", out, "--from-export", export,
+                       cwd=tmp_path)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert f"1 finished now, 2 already finished (2 copied from {export})" in result.stdout
+    for seed in (0, 1):  # the committed runs, as they were: not trained again
+        for name in ("results.json", "config.json", "eval.csv.gz"):
+            assert (out / f"a-s{seed}" / name).read_bytes() == committed[f"a-s{seed}/{name}"]
+        assert not (out / f"a-s{seed}" / "tb").exists()
+    assert json.loads((out / "a-s2" / "results.json").read_text())["iterations"] == 100
+    again = run_sweep(two_sweeps["experiment"], *flags, "--out", out, "--from-export", export,
+                      cwd=tmp_path)  # fmt: skip
+    assert again.returncode == 0 and "0 finished now, 3 already finished" in again.stdout
+
+    assert cli_main(["report", str(out), "--export", str(export)]) == 0
+    exported = _tree(export)
+    for seed in (0, 1):
+        assert exported[f"a-s{seed}/results.json"] == committed[f"a-s{seed}/results.json"]
+        assert exported[f"a-s{seed}/eval.csv.gz"] == committed[f"a-s{seed}/eval.csv.gz"]
+    assert "a-s2/results.json" in exported
+    table = (export / "report" / "tiny.md").read_text()
+    assert "| a | 3 |" in table

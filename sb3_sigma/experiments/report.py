@@ -50,7 +50,7 @@ from ..errors import ConfigError, ReportError
 from ..learning.config import DEFAULTS, RunConfig, is_thesis_budget
 from ..learning.runs import RunFolder
 from .experiment import budget_text
-from .sweep import MANIFEST, NOT_THESIS_NOTE
+from .sweep import CURVE_FILE, MANIFEST, NOT_THESIS_NOTE
 
 #: z of a two-sided 95% interval.
 Z_95 = 1.959963984540054
@@ -62,8 +62,6 @@ CURVE_COLUMNS = {
     "eval/exact_value": "exact_value",
     "eval/optimal": "optimal",
 }
-#: A run's evaluation curve in an export (where it has no TensorBoard events).
-CURVE_FILE = "eval.csv.gz"
 #: Manifest entries of a run an export leaves out: how it was started, with this machine's paths
 #: (its ``config.json`` holds every setting).
 UNEXPORTED_RUN_KEYS = ("arguments", "command")
@@ -885,18 +883,28 @@ def export_results(sweep_dir: str | Path, export_dir: str | Path) -> list[Path]:
     ``exported_from``), the sweep's copy of the experiment file and per run folder its
     ``results.json``, ``config.json`` and evaluation curve as :data:`CURVE_FILE`: no models,
     checkpoints or TensorBoard events. Files of a run that the sweep no longer has are removed,
-    and exporting the same runs again writes the same bytes. ``sb3-sigma report export_dir``
-    regenerates the sweep's tables from it alone.
+    but a finished run is never lost (:func:`dropped_runs`), and exporting the same runs again
+    writes the same bytes. ``sb3-sigma report export_dir`` regenerates the sweep's tables from
+    it alone.
 
     :param sweep_dir: the sweep folder (or an earlier export).
     :param export_dir: the folder, e.g. ``experiments/results/table9.1``.
     :return: the files written.
-    :raises ReportError: not a sweep folder, or the export folder is the sweep folder.
+    :raises ReportError: not a sweep folder, the export folder is the sweep folder, or
+        exporting would lose finished runs of an earlier export there.
     """
     sweep = load_sweep(sweep_dir)
     out = Path(export_dir)
     if out.resolve() == sweep.path.resolve():
         raise ReportError(f"--export {out} is the sweep folder itself; give another folder")
+    dropped = dropped_runs(sweep, out)
+    if dropped:
+        more = f" (+{len(dropped) - 3} more)" if len(dropped) > 3 else ""
+        names = ", ".join(dropped[:3]) + more
+        raise ReportError(
+            f"{out} holds finished runs that {sweep.path} has not ({names}); "
+            f"continue the sweep with --from-export {out} first, or give another --export folder"
+        )
     out.mkdir(parents=True, exist_ok=True)
     manifest = dict(sweep.manifest, exported_from=str(sweep.path))
     manifest["runs"] = {
@@ -926,6 +934,17 @@ def export_results(sweep_dir: str | Path, export_dir: str | Path) -> list[Path]:
         else:
             (target / CURVE_FILE).unlink(missing_ok=True)
     return written
+
+
+def dropped_runs(sweep: Sweep, export_dir: Path) -> list[str]:
+    """The finished runs of an earlier export in ``export_dir`` that exporting ``sweep`` there
+    would lose: those the sweep has not finished (a sweep on a fresh clone, not continued from
+    the export with ``sb3-sigma sweep --from-export``)."""
+    if not (export_dir / MANIFEST).is_file():
+        return []
+    have = {run.name for run in sweep.runs if run.results is not None}
+    earlier = load_sweep(export_dir)
+    return [run.name for run in earlier.runs if run.results is not None and run.name not in have]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

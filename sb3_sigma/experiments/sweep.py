@@ -90,6 +90,11 @@ STOP_GRACE_SECONDS = 10.0
 #: Seeds of a configuration trained in one process by default: a thesis table row (50 seeds)
 #: in one process, where training costs about as much per iteration as one seed alone.
 DEFAULT_SEEDS_PER_PROCESS = 50
+#: A run's evaluation curve in an export (where it has no TensorBoard events).
+CURVE_FILE = "eval.csv.gz"
+#: What an export (``sb3-sigma report --export``) keeps of a run folder, and what
+#: ``--from-export`` copies back.
+EXPORTED_FILES = ("results.json", "config.json", CURVE_FILE)
 
 
 # --- the plan ---------------------------------------------------------------------------------
@@ -682,27 +687,78 @@ def check_consistent(plan: SweepPlan) -> None:
 
     :raises SweepError: an existing run folder whose ``config.json`` differs from the plan.
     """
-    ignored = {"log_dir", "progress", "name"}
-    defaults = DEFAULTS.to_dict()
     for spec in plan.runs:
-        path = RunFolder(Path(spec.run_dir)).config
-        if not path.is_file():
-            continue
-        try:
-            saved = {**defaults, **json.loads(path.read_text())}
-        except json.JSONDecodeError:
-            continue  # a run that died while starting; it is started again
-        wanted = plan.configs[spec.name].to_dict()
-        changed = [
-            f"{key} {saved.get(key)!r} -> {wanted[key]!r}"
-            for key in wanted
-            if key not in ignored and saved.get(key) != wanted[key]
-        ]
+        changed = changed_settings(plan, spec, Path(spec.run_dir))
         if changed:
             raise SweepError(
                 f"{spec.run_dir} was made with other settings ({'; '.join(changed[:3])}); "
                 "use another --out for other settings or budgets"
             )
+
+
+def changed_settings(plan: SweepPlan, spec: RunSpec, run_dir: Path) -> list[str]:
+    """How the ``config.json`` in ``run_dir`` differs from the plan's run ``spec``, as
+    ``"key old -> new"`` (empty when it matches, or when there is no readable one)."""
+    path = RunFolder(run_dir).config
+    if not path.is_file():
+        return []
+    try:
+        saved = {**DEFAULTS.to_dict(), **json.loads(path.read_text())}
+    except json.JSONDecodeError:
+        return []  # a run that died while starting; it is started again
+    wanted = plan.configs[spec.name].to_dict()
+    ignored = {"log_dir", "progress", "name"}
+    return [
+        f"{key} {saved.get(key)!r} -> {wanted[key]!r}"
+        for key in wanted
+        if key not in ignored and saved.get(key) != wanted[key]
+    ]
+
+
+def import_finished(plan: SweepPlan, export_dir: str | Path) -> list[str]:
+    """Copy the finished runs of an export (``sb3-sigma report --export``, e.g. the committed
+    ``experiments/results/table9.1``) into the sweep folder, so that a sweep continued from a
+    fresh clone skips them and its next export keeps them.
+
+    Only the plan's runs that the sweep folder does not have are copied (their
+    :data:`EXPORTED_FILES`); nothing is written unless every finished run of the export was made
+    with the plan's settings.
+
+    :return: the names of the runs copied.
+    :raises SweepError: no export there, an exported run of other settings, or a run finished
+        in the export that the sweep folder has started too.
+    """
+    export = Path(export_dir)
+    if not (export / MANIFEST).is_file():
+        raise SweepError(
+            f"--from-export {export} has no {MANIFEST}; give a folder written by "
+            "sb3-sigma report --export"
+        )
+    finished = [s for s in plan.runs if (export / s.name / "results.json").is_file()]
+    for spec in finished:
+        changed = changed_settings(plan, spec, export / spec.name)
+        if changed:
+            raise SweepError(
+                f"{export / spec.name} was made with other settings ({'; '.join(changed[:3])}); "
+                "continue it with the budget and --set flags it was made with"
+            )
+    todo = []
+    for spec in finished:
+        state = run_state(Path(spec.run_dir))
+        if state in ("resumable", "partial"):
+            raise SweepError(
+                f"{spec.name} is finished in {export} and started in {plan.out_dir} too; remove "
+                f"{spec.run_dir} to use the exported run, or sweep without --from-export"
+            )
+        if state == "absent":
+            todo.append(spec)
+    for spec in todo:
+        target = Path(spec.run_dir)
+        target.mkdir(parents=True)
+        for name in EXPORTED_FILES:
+            if (export / spec.name / name).is_file():
+                shutil.copyfile(export / spec.name / name, target / name)
+    return [spec.name for spec in todo]
 
 
 # --- progress ---------------------------------------------------------------------------------
@@ -837,6 +893,8 @@ class SweepSummary:
 
     finished: int = 0
     skipped: int = 0
+    #: of the skipped, those copied from ``--from-export``
+    imported: int = 0
     failed: int = 0
     interrupted: bool = False
     busy: int = 0
@@ -853,6 +911,7 @@ def run_sweep(
     scheduler: str | None = None,
     client: Any = None,
     stream: TextIO | None = None,
+    from_export: str | Path | None = None,
 ) -> SweepSummary:
     """Execute every run of the plan not finished yet, in processes of up to
     ``plan.seeds_per_process`` seeds (:func:`plan_batches`); record outcomes in the manifest.
@@ -862,6 +921,7 @@ def run_sweep(
         scheduler, the workers of the local cluster started for the sweep.
     :param scheduler: address of a running Dask scheduler (``tcp://host:8786``).
     :param client: an existing ``distributed.Client`` (e.g. on a dask-jobqueue cluster).
+    :param from_export: first copy the finished runs of this export in (:func:`import_finished`).
     :raises SweepError: the sweep folder is in use or holds runs of other settings.
     """
     if engine not in ENGINES:
@@ -871,11 +931,12 @@ def run_sweep(
     plan.out_dir.mkdir(parents=True, exist_ok=True)
     with _sweep_lock(plan.out_dir):
         check_consistent(plan)
+        imported = import_finished(plan, from_export) if from_export is not None else []
         shutil.copyfile(plan.experiment.path, plan.out_dir / "experiment.toml")
         manifest = Manifest(plan, engine)
         manifest.save()
         todo = [s for s in plan.runs if manifest.runs[s.name]["status"] != "finished"]
-        summary = SweepSummary(skipped=len(plan.runs) - len(todo))
+        summary = SweepSummary(skipped=len(plan.runs) - len(todo), imported=len(imported))
         for spec in plan.runs:
             if spec not in todo and not RunFolder(Path(spec.run_dir)).sweep_record.is_file():
                 _write_run_record(spec, RunOutcome(spec.name, "finished"))
@@ -1201,6 +1262,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "finished seeds and resumes a checkpointed batch as it is")  # fmt: skip
     add("--out", default=None, metavar="DIR",
         help="sweep folder (default: sweeps/<experiment>-<budget>)")  # fmt: skip
+    add("--from-export", default=None, metavar="EXPORT",
+        help="first copy in the finished runs of an export (sb3-sigma report --export), e.g. "
+        "the committed experiments/results/<table>; a fresh clone's sweep skips them")  # fmt: skip
     add("--budget", default="thesis", metavar="NAME",
         help="a budget of the file: thesis (default) or quick")  # fmt: skip
     add("--only", default=None, metavar="NAMES",
@@ -1224,11 +1288,12 @@ def main(args: argparse.Namespace) -> int:
         experiment, out, args.budget, args.seeds, parse_assignments(args.assignments), only,
         args.seeds_per_process,
     )  # fmt: skip
-    summary = run_sweep(plan, args.engine, args.jobs, args.scheduler)
+    summary = run_sweep(plan, args.engine, args.jobs, args.scheduler, from_export=args.from_export)
     budget = budget_text(plan.budget, plan.thesis_budget)
+    imported = f" ({summary.imported} copied from {args.from_export})" if summary.imported else ""
     print(
         f"{experiment.name} ({budget}): {summary.finished} finished now, {summary.skipped} "
-        f"already finished, {summary.failed} failed, of {len(plan.runs)} runs in "
+        f"already finished{imported}, {summary.failed} failed, of {len(plan.runs)} runs in "
         f"{duration_text(summary.wall_seconds)}; manifest {plan.out_dir / MANIFEST}"
     )
     for name, error in summary.failures.items():
