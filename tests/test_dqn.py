@@ -153,3 +153,67 @@ def test_huber_loss_option(trainer):
     learner.train(gradient_steps=1, batch_size=8)
     assert np.isfinite(learner.last_loss)
     learner.loss = "mse"
+
+
+def _state(learner):
+    """Every bit a step changes: parameters, optimizer state, sampler, losses."""
+    tensors = [p.detach().clone() for p in learner.policy.parameters()]
+    for state in learner.policy.optimizer.state.values():
+        tensors += [v.clone() for v in state.values() if th.is_tensor(v)]
+    return tensors, copy.deepcopy(learner.replay_buffer.state_dict()), learner.last_losses.copy()
+
+
+@pytest.mark.parametrize("n_seeds, learning", [(1, None), (3, None), (3, [True, False, True])])
+def test_the_linear_step_in_closed_form_gives_autograds_bits(tmp_path, monkeypatch, n_seeds,
+                                                              learning):  # fmt: skip
+    """The small net's closed-form step (NextStepDQN._linear_step) against the same steps through
+    autograd and torch's RMSprop, from the same state: equal to the last bit, at every step."""
+    config = RunConfig(
+        horizon=3, learner="sigma", exploration="individual-actions", net="small",
+        buffer_size=200, learning_starts=40, batch_size=8, progress=False, seed=5,
+    )  # fmt: skip
+    trainer = Trainer(config, tmp_path / "run", seeds=range(n_seeds))
+    for _ in range(60):
+        trainer.run_iteration()  # learning: every optimizer has its state
+    mask = None if learning is None else np.array(learning)
+    for chain in trainer.learners:
+        for learner in chain:  # the last step (no successor) too
+            assert learner._steps_in_closed_form(th.zeros(n_seeds, 8, 1))
+            start = copy.deepcopy(learner.policy.state_dict())
+            opt_start = copy.deepcopy(learner.policy.optimizer.state_dict())
+            rngs = copy.deepcopy(learner.replay_buffer.state_dict())
+            runs = []
+            for closed_form in (True, False):
+                learner.policy.load_state_dict(start)
+                # a loaded optimizer state holds the given tensors, which the steps change
+                learner.policy.optimizer.load_state_dict(copy.deepcopy(opt_start))
+                learner.replay_buffer.load_state_dict(copy.deepcopy(rngs))
+                if not closed_form:
+                    monkeypatch.setattr(learner, "_steps_in_closed_form", lambda _: False)
+                learner.train(4, 8, mask)
+                runs.append(_state(learner))
+                monkeypatch.undo()
+            (fast, fast_rng, fast_loss), (slow, slow_rng, slow_loss) = runs
+            assert all(th.equal(a, b) for a, b in zip(fast, slow, strict=True))
+            assert fast_rng == slow_rng
+            np.testing.assert_array_equal(fast_loss, slow_loss)
+            moved = zip(fast[:2], list(start.values())[:2], strict=True)
+            assert not all(th.equal(a, b) for a, b in moved)  # the steps did something
+
+
+def test_only_the_plain_linear_rmsprop_step_takes_the_closed_form(trainer):
+    learner = trainer.learners[0][0]  # the large net's t = 0: linear (no hidden layer), RMSprop
+    dense = th.zeros(1, 8, 1)
+    assert learner._steps_in_closed_form(dense)
+    assert not trainer.learners[0][1]._steps_in_closed_form(dense)  # a hidden layer
+    group = learner.policy.optimizer.param_groups[0]
+    for key, value in (("momentum", 0.9), ("centered", True), ("weight_decay", 0.1)):
+        saved, group[key] = group[key], value
+        assert not learner._steps_in_closed_form(dense), key
+        group[key] = saved
+    learner.max_grad_norm, saved = 10.0, learner.max_grad_norm
+    assert not learner._steps_in_closed_form(dense)
+    learner.max_grad_norm = saved
+    learner.loss = "huber"
+    assert not learner._steps_in_closed_form(dense)
+    learner.loss = "mse"

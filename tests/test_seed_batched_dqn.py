@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import copy
 import math
+import os
+import subprocess
+import sys
 import zipfile
 
 import gymnasium as gym
@@ -343,3 +346,27 @@ def test_a_successor_with_other_seed_counts_is_refused():
     head.replay_buffer = FixedReplay.random(2, N_IN, N_NEXT, np.random.default_rng(0))
     with pytest.raises(ValueError, match="successor"):
         head.train(1, BATCH)
+
+
+ALIGNMENT_PROBE = """
+import sb3_sigma, os, torch as th
+th.set_num_threads(1)  # as the trainer runs (--torch-threads 1)
+th.manual_seed(0)
+W, X, b = th.randn(4, 3, 77), th.randn(4, 50, 77).transpose(1, 2), th.randn(4, 3, 1)
+out = th.baddbmm(b, W, X)
+alone = [th.baddbmm(b[k:k + 1].clone(), W[k:k + 1].clone(), X[k:k + 1].clone()) for k in range(4)]
+print(os.environ["MKL_CBWR"], all(th.equal(out[k:k + 1], alone[k]) for k in range(4)))
+"""
+
+
+def test_importing_the_package_makes_a_seeds_products_independent_of_its_offset():
+    """Seed k's slice of stacked weights (3 x 77 floats: odd seeds sit at unaligned offsets)
+    gives the bits of the same seed alone, in a process whose environment does not set
+    MKL_CBWR (the package asks MKL for reproducible results; see sb3_sigma/__init__.py)."""
+    env = {key: value for key, value in os.environ.items() if key != "MKL_CBWR"}
+    result = subprocess.run(
+        [sys.executable, "-c", ALIGNMENT_PROBE], capture_output=True, text=True, env=env,
+        timeout=120,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["AVX2,STRICT", "True"]

@@ -256,6 +256,9 @@ class NextStepDQN(DQN):
                     else:
                         next_q = next_q.max(dim=2)[0]
                     target = batch.rewards + (1 - batch.dones) * self.gamma * next_q[..., None]
+            if self._steps_in_closed_form(batch.observations):
+                losses.append(self._linear_step(batch.observations, batch.actions, target))
+                continue
             rows = None  # the first weight's rows on the sparse minibatch's columns
             if isinstance(batch.observations, SparseInputs):
                 rows = self.q_net.first_layer_rows(batch.observations)
@@ -295,6 +298,61 @@ class NextStepDQN(DQN):
         if learning is not None:
             self.last_losses[~learning] = np.nan
         self.last_loss = float(self.last_losses[0] if n_seeds == 1 else self.last_losses.mean())
+
+    def _steps_in_closed_form(self, observations) -> bool:
+        """Whether :meth:`_linear_step` takes this step: a linear network (the small net) on
+        dense inputs, the squared error, no clipping, and torch's plain RMSprop (no momentum,
+        centring or weight decay) that has stepped before (its state exists)."""
+        layers = self.q_net.layers if self.seed_batched else ()
+        optimizer = self.policy.optimizer
+        if len(layers) != 1 or isinstance(observations, SparseInputs) or self.loss != "mse":
+            return False
+        if type(optimizer) is not th.optim.RMSprop or math.isfinite(self.max_grad_norm):
+            return False
+        group = optimizer.param_groups[0]
+        plain = not (group["momentum"] or group["centered"] or group["weight_decay"])
+        plain = plain and not group["maximize"] and len(optimizer.param_groups) == 1
+        return plain and all(p in optimizer.state for p in (layers[0].weight, layers[0].bias))
+
+    @th.no_grad()
+    def _linear_step(
+        self, observations: th.Tensor, actions: th.Tensor, target: th.Tensor
+    ) -> th.Tensor:
+        """One TD step of a linear learner, its gradient in closed form: for Q = W x + b and the
+        per-seed mean squared TD error of Eq. 4.2.1 over the minibatch, dL/dQ(x_j, a_j) =
+        2 (Q - y_j) / B at the action taken and 0 elsewhere; dL/dW = (dL/dQ) x^T, dL/db =
+        sum_j dL/dQ. It runs the operations of autograd's backward pass and of torch's RMSprop
+        step, in their order and memory layouts, so it gives their bits (``tests/test_dqn.py``)
+        without their per-call cost (about 40 % of a small learner's step at small K).
+
+        :param observations: the dense minibatch ``[K, B, in]``.
+        :param actions: the actions taken, ``[K, B, 1]``.
+        :param target: the TD targets, ``[K, B, 1]``.
+        :return: each seed's loss, ``[K]``.
+        """
+        layer = self.q_net.layers[0]
+        columns = observations.float().transpose(1, 2)
+        q_all = th.baddbmm(layer.bias.unsqueeze(2), layer.weight, columns).transpose(1, 2)
+        index = actions.long()
+        q = q_all.gather(2, index)
+        difference = q - target
+        if self.n_seeds == 1:  # the fused mean of the autograd path: the same bits
+            per_seed = F.mse_loss(q, target).reshape(1)
+        else:
+            per_seed = difference.pow(2).mean(dim=(1, 2))
+        grad_q = (difference * 2.0) * (1.0 / difference[0].numel())
+        grad_out = q_all.new_zeros(q_all.shape).scatter_add_(2, index, grad_q).transpose(1, 2)
+        grads = th.bmm(grad_out, columns.transpose(1, 2)), grad_out.sum(dim=2, keepdim=True)
+        optimizer = self.policy.optimizer
+        group = optimizer.param_groups[0]
+        for parameter, grad in zip((layer.weight, layer.bias), grads, strict=True):
+            grad = grad.view_as(parameter)
+            state = optimizer.state[parameter]
+            state["step"] += 1
+            square_avg = state["square_avg"]
+            square_avg.mul_(group["alpha"]).addcmul_(grad, grad, value=1 - group["alpha"])
+            parameter.addcdiv_(grad, square_avg.sqrt().add_(group["eps"]), value=-group["lr"])
+        return per_seed
 
     def _set_first_layer_grad(
         self,
