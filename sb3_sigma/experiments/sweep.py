@@ -92,9 +92,6 @@ STOP_GRACE_SECONDS = 10.0
 DEFAULT_SEEDS_PER_PROCESS = 50
 #: A run's evaluation curve in an export (where it has no TensorBoard events).
 CURVE_FILE = "eval.csv.gz"
-#: What an export (``sb3-sigma report --export``) keeps of a run folder, and what
-#: ``--from-export`` copies back.
-EXPORTED_FILES = ("results.json", "config.json", CURVE_FILE)
 
 
 # --- the plan ---------------------------------------------------------------------------------
@@ -720,9 +717,9 @@ def import_finished(plan: SweepPlan, export_dir: str | Path) -> list[str]:
     ``experiments/results/table9.1``) into the sweep folder, so that a sweep continued from a
     fresh clone skips them and its next export keeps them.
 
-    Only the plan's runs that the sweep folder does not have are copied (their
-    :data:`EXPORTED_FILES`); nothing is written unless every finished run of the export was made
-    with the plan's settings.
+    Only the plan's runs that the sweep folder does not have are copied (what the export keeps
+    of them: ``results.json``, ``config.json`` and :data:`CURVE_FILE`); nothing is written
+    unless every finished run of the export was made with the plan's settings.
 
     :return: the names of the runs copied.
     :raises SweepError: no export there, an exported run of other settings, or a run finished
@@ -734,7 +731,7 @@ def import_finished(plan: SweepPlan, export_dir: str | Path) -> list[str]:
             f"--from-export {export} has no {MANIFEST}; give a folder written by "
             "sb3-sigma report --export"
         )
-    finished = [s for s in plan.runs if (export / s.name / "results.json").is_file()]
+    finished = [s for s in plan.runs if RunFolder(export / s.name).results.is_file()]
     for spec in finished:
         changed = changed_settings(plan, spec, export / spec.name)
         if changed:
@@ -753,11 +750,12 @@ def import_finished(plan: SweepPlan, export_dir: str | Path) -> list[str]:
         if state == "absent":
             todo.append(spec)
     for spec in todo:
-        target = Path(spec.run_dir)
-        target.mkdir(parents=True)
-        for name in EXPORTED_FILES:
-            if (export / spec.name / name).is_file():
-                shutil.copyfile(export / spec.name / name, target / name)
+        source, target = RunFolder(export / spec.name), RunFolder(Path(spec.run_dir))
+        target.path.mkdir(parents=True)
+        pairs = [(source.results, target.results), (source.config, target.config)]
+        for origin, copy in [*pairs, (source.path / CURVE_FILE, target.path / CURVE_FILE)]:
+            if origin.is_file():
+                shutil.copyfile(origin, copy)
     return [spec.name for spec in todo]
 
 
