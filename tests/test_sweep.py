@@ -142,6 +142,27 @@ def test_overrides_reach_train_py_flags(tmp_path):
     assert to_arguments({"progress": True}) == []
 
 
+def test_the_progress_line_names_the_budget_as_the_report_does(tmp_path):
+    path = tmp_path / "row.toml"
+    path.write_text('experiment = "row"\nseeds = 1\n[[configuration]]\nname = "a"\n')
+    experiment = load_experiment(path)
+    thesis = plan_sweep(experiment, tmp_path / "thesis", seeds=1)
+    assert thesis.label == "row [thesis settings, 1,000,000 iterations]"
+    shortened = plan_sweep(
+        experiment, tmp_path / "short", seeds=1, overrides={"iterations": 500_000}
+    )
+    assert not shortened.thesis_budget
+    assert shortened.label == (
+        "row [thesis settings, 500,000 of the thesis's 1,000,000 iterations]"
+    )
+    changed = plan_sweep(experiment, tmp_path / "changed", seeds=1, overrides={"epsilon": 0.2})
+    assert changed.label == (
+        "row [thesis budget with changed settings: NOT the thesis budget (1,000,000 iterations)]"
+    )
+    quick = plan_sweep(experiment, tmp_path / "quick", seeds=1, budget="quick")
+    assert quick.label == "row [quick budget: NOT the thesis budget (8,000 iterations)]"
+
+
 def test_a_run_made_before_a_setting_existed_counts_as_that_settings_default(tmp_path):
     experiment = load_experiment(write_experiment(tmp_path, '[[configuration]]\nname = "a"\n'))
     plan = plan_sweep(experiment, tmp_path / "out", seeds=1)

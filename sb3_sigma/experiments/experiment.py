@@ -21,6 +21,7 @@ thesis's). Running the configurations is :mod:`sb3_sigma.experiments.sweep`'s jo
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import sys
 from collections.abc import Sequence
@@ -36,7 +37,14 @@ else:  # pragma: no cover - Python 3.10
 
 from ..core.problems import BUILT_IN
 from ..errors import ConfigError
-from ..learning.config import MANAGED_KEYS, RunConfig, coerce, field_name
+from ..learning.config import (
+    DEFAULTS,
+    MANAGED_KEYS,
+    RunConfig,
+    coerce,
+    field_name,
+    is_thesis_budget,
+)
 from ..learning.presets import load_preset
 
 EXPERIMENT_KEYS = {"experiment", "title", "seeds", "first_seed", "settings", "budget"}
@@ -384,3 +392,27 @@ def budget_text(budget: str, thesis_budget: bool) -> str:
     if budget == "thesis":
         return "thesis budget with changed settings: NOT the thesis budget"
     return f"{budget} budget: NOT the thesis budget"
+
+
+def budget_words(budget: str, configs: Sequence[RunConfig], seeds: str = "") -> str:
+    """The budget of some runs in words that cannot be misread: "thesis settings, 1,000,000
+    iterations", "thesis settings, 300,000 of the thesis's 1,000,000 iterations" (every budget
+    setting the thesis's but the iterations), otherwise :func:`budget_text` and the iterations
+    ("quick budget: NOT the thesis budget (8,000 iterations)").
+
+    :param budget: the budget's name in the experiment file.
+    :param configs: the runs' settings.
+    :param seeds: how many seeds, said after the iterations ("50 seeds").
+    """
+    low, high = min(c.iterations for c in configs), max(c.iterations for c in configs)
+    iterations = f"{low:,}" if low == high else f"{low:,}-{high:,}"
+    seeds = f", {seeds}" if seeds else ""
+    thesis_settings = all(
+        is_thesis_budget(dataclasses.replace(config, iterations=DEFAULTS.iterations))
+        for config in configs
+    )
+    if not thesis_settings:
+        return f"{budget_text(budget, False)} ({iterations} iterations{seeds})"
+    if (low, high) != (DEFAULTS.iterations, DEFAULTS.iterations):
+        iterations = f"{iterations} of the thesis's {DEFAULTS.iterations:,}"
+    return f"thesis settings, {iterations} iterations{seeds}"

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import gzip
 import io
 import json
@@ -47,9 +46,9 @@ import numpy as np
 
 from ..core.evaluation import OPTIMAL_TOLERANCE
 from ..errors import ConfigError, ReportError
-from ..learning.config import DEFAULTS, RunConfig, is_thesis_budget
+from ..learning.config import RunConfig
 from ..learning.runs import RunFolder
-from .experiment import budget_text
+from .experiment import budget_text, budget_words
 from .sweep import CURVE_FILE, MANIFEST, NOT_THESIS_NOTE
 
 #: z of a two-sided 95% interval.
@@ -428,17 +427,7 @@ def row_budget_label(manifest: dict, row: Row) -> str:
     configs = [run.run_config for run in row.runs if run.run_config is not None]
     if not configs:
         return f"{budget_text(budget, bool(manifest.get('thesis_budget')))}, {seeds}"
-    iterations = _range([config.iterations for config in configs])
-    thesis_iterations = _number(DEFAULTS.iterations)
-    thesis_settings = all(
-        is_thesis_budget(dataclasses.replace(config, iterations=DEFAULTS.iterations))
-        for config in configs
-    )
-    if not thesis_settings:
-        return f"{budget_text(budget, False)} ({iterations} iterations, {seeds})"
-    if iterations != thesis_iterations:
-        iterations = f"{iterations} of the thesis's {thesis_iterations}"
-    return f"thesis settings, {iterations} iterations, {seeds}"
+    return budget_words(budget, configs, seeds)
 
 
 def budget_label(manifest: dict) -> str:

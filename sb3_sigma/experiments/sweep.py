@@ -69,6 +69,7 @@ from ..learning.runs import RunFolder, atomic_write_text
 from .experiment import (
     Experiment,
     budget_text,
+    budget_words,
     load_experiment,
     parse_assignments,
     resolve_settings,
@@ -151,6 +152,12 @@ class SweepPlan:
     overrides: dict[str, Any] = field(default_factory=dict)
     seeds_per_process: int = DEFAULT_SEEDS_PER_PROCESS
     batch_arguments: dict[str, tuple[str, ...]] = field(default_factory=dict)
+
+    @property
+    def label(self) -> str:
+        """The progress line's name: the experiment and its budget in words that cannot be
+        misread (``table8.1 [thesis settings, 500,000 of the thesis's 1,000,000 iterations]``)."""
+        return f"{self.experiment.name} [{budget_words(self.budget, list(self.configs.values()))}]"
 
     def process_size(self, configuration: str) -> int:
         """The most seeds of ``configuration`` one process trains (one for a forced start that
@@ -939,7 +946,7 @@ def run_sweep(
             if spec not in todo and not RunFolder(Path(spec.run_dir)).sweep_record.is_file():
                 _write_run_record(spec, RunOutcome(spec.name, "finished"))
         batches = plan_batches(plan, todo)
-        label = f"{plan.experiment.name} [{budget_text(plan.budget, plan.thesis_budget)}]"
+        label = plan.label
         start = time.time()
         if batches:
             if engine == "local":
