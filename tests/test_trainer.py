@@ -288,6 +288,32 @@ def test_epsilon_schedule_gradient_steps_and_adam_reach_the_learners(tmp_path):
     assert type(learner.policy.optimizer) is th.optim.Adam
 
 
+@pytest.mark.parametrize("sparse_inputs", ["off", "on"])  # closed-form step; LazyRMSprop
+def test_a_falling_step_size_is_sb3s_linear_schedule_in_every_learner(tmp_path, sparse_inputs):
+    from stable_baselines3.common.utils import LinearSchedule
+
+    config = small(learning_rate=0.01, learning_rate_final=0.001, sparse_inputs=sparse_inputs)
+    schedule = LinearSchedule(0.01, 0.001, 1.0)
+    trainer = Trainer(config, tmp_path / "falling")
+    constant = Trainer(small(learning_rate=0.01, sparse_inputs=sparse_inputs), tmp_path / "c")
+    for i in range(config.iterations):
+        trainer.run_iteration()
+        constant.run_iteration()
+        groups = [
+            group for chain in trainer.learners for learner in chain
+            for group in learner.policy.optimizer.param_groups
+        ]  # fmt: skip
+        if i + 1 >= config.learning_starts:  # stepped at this iteration
+            assert {group["lr"] for group in groups} == {schedule(1.0 - i / config.iterations)}
+    assert groups[0]["lr"] == pytest.approx(0.001 + 0.009 / config.iterations)
+    learners = zip(trainer.learners[0], constant.learners[0], strict=True)
+    assert all(  # the same draws and the same first step, then other steps
+        not th.equal(a.q_net.layers[0].weight, b.q_net.layers[0].weight) for a, b in learners
+    )
+    with pytest.raises(ConfigError, match="--learning-rate-final cannot be used with --force"):
+        small(learning_rate_final=0.0, force_policy=["OL", "Li", "Li"]).validate()
+
+
 def test_rmsprop_alpha_reaches_every_optimizer(tmp_path):
     """--rmsprop-alpha is the smoothing constant of every network's RMSprop, the lazy sparse
     one included; the default is torch's 0.99."""
@@ -310,7 +336,7 @@ def test_new_options_resume_bit_for_bit(tmp_path):
     trainer, ends with the networks of the run that never stopped."""
     options = dict(optimizer="adam", tau=0.3, target_update_interval=4, gradient_steps=2,
                    double_dqn=True, exploration_initial_eps=1.0, loss="huber",
-                   weight_init="glorot")  # fmt: skip
+                   weight_init="glorot", learning_rate_final=0.0)  # fmt: skip
     whole = Trainer(small(**options), tmp_path / "whole")
     for _ in range(40):
         whole.run_iteration()

@@ -122,6 +122,11 @@ class RunConfig:
     seed: int = _setting(0, "seed of everything random in the run", "int", minimum=0,
                          managed=True)  # fmt: skip
     learning_rate: float = _setting(1e-3, "RMSprop step size", "float", above=0.0, budget=True)
+    learning_rate_final: float | None = _setting(
+        None, "step size at the end of the run, reached linearly from --learning-rate over "
+        "the --iterations (SB3's LinearSchedule as the learning_rate; default: a constant "
+        "--learning-rate)", "float", minimum=0.0, optional=True, budget=True,
+    )  # fmt: skip
     batch_size: int = _setting(50, "minibatch size of each gradient step", "int", minimum=1,
                                budget=True)  # fmt: skip
     buffer_size: int = _setting(20_000, "replay memory per learner (FIFO)", "int", minimum=1,
@@ -230,6 +235,12 @@ class RunConfig:
                 f"--rmsprop-alpha only applies to --optimizer rmsprop, not {self.optimizer}: "
                 "drop it or use --optimizer rmsprop"
             )
+        if self.learning_rate_final is not None and self.force_policy is not None:
+            raise ConfigError(
+                "--learning-rate-final cannot be used with --force-policy (seeds leave their "
+                "forcing phases at different iterations, and a batch shares one step size): "
+                "drop one of them"
+            )
         if self.learning_starts < self.batch_size:
             raise ConfigError("--learning-starts must be at least --batch-size")
         if self.learning_starts > self.buffer_size:
@@ -257,10 +268,15 @@ class RunConfig:
         ``exploration_initial_eps`` down to ``epsilon`` over ``exploration_fraction`` of the
         ``iterations`` (SB3's ``LinearSchedule``, its arithmetic to the last bit)."""
         start, fraction = self.exploration_initial_eps, self.exploration_fraction
-        progress = 1 - (1.0 - iteration / self.iterations)  # SB3's 1 - progress_remaining
+        progress = 1 - self.progress_remaining(iteration)
         if start is None or progress > fraction:
             return self.epsilon
         return start + progress * (self.epsilon - start) / fraction
+
+    def progress_remaining(self, iteration: int) -> float:
+        """SB3's ``progress_remaining`` at iteration ``iteration`` (0-based) of the run, which
+        its schedules (here the step size's, ``--learning-rate-final``) are functions of."""
+        return 1.0 - iteration / self.iterations
 
     @property
     def uses_sigma(self) -> bool:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import torch as th
+from stable_baselines3.common.utils import LinearSchedule
 
 from wrappers.views import AgentTimestepView
 
@@ -64,6 +65,15 @@ def optimizer_kwargs(config: RunConfig) -> dict:
     return {"alpha": config.rmsprop_alpha} if config.optimizer == "rmsprop" else {}
 
 
+def learning_rate(config: RunConfig) -> float | LinearSchedule:
+    """SB3's ``learning_rate`` of every learner: ``--learning-rate``, or SB3's linear schedule
+    from it to ``--learning-rate-final`` over the run (the trainer sets each learner's
+    ``progress_remaining``, :meth:`RunConfig.progress_remaining`)."""
+    if config.learning_rate_final is None:
+        return config.learning_rate
+    return LinearSchedule(config.learning_rate, config.learning_rate_final, 1.0)
+
+
 def build_learners(
     views: Sequence[Sequence[AgentTimestepView]],
     config: RunConfig,
@@ -92,7 +102,7 @@ def build_learners(
                     loss=config.loss,
                     double_dqn=config.double_dqn,
                     sparse_inputs=config.sparse_inputs,
-                    learning_rate=config.learning_rate,
+                    learning_rate=learning_rate(config),
                     batch_size=config.batch_size,
                     gamma=config.gamma,
                     tau=config.tau,

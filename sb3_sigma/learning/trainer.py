@@ -255,9 +255,11 @@ class Trainer:
         self.iteration += 1
         learning = self.memory.sizes >= self.config.learning_starts
         if learning.any():
+            remaining = self.config.progress_remaining(since[0])  # unforced: since = iteration
             for i in range(n):
                 for t in range(h):
                     learner = self.learners[i][t]
+                    learner._current_progress_remaining = remaining  # for the step size's schedule
                     learner.train(self.config.gradient_steps, self.config.batch_size, learning)
                     losses = learner.last_losses
                     finite = np.isfinite(losses) | ~learning
