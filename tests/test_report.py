@@ -171,6 +171,8 @@ def test_the_thesis_budget_with_changed_settings_is_not_called_the_thesis_budget
     assert changed.startswith("THESIS BUDGET WITH CHANGED SETTINGS: NOT the thesis budget")
     assert budget_label({"budget": "quick", "thesis_budget": False}).startswith("QUICK BUDGET: NOT")
     assert budget_label({"budget": "thesis", "thesis_budget": True}) == "thesis budget"
+    presets = budget_label({"budget": "thesis", "thesis_budget": False}, presets=True)
+    assert presets.startswith("PRESETS' OWN SETTINGS: NOT the thesis budget")
 
 
 def test_markdown_table_has_counts_intervals_thesis_and_budget(known_sweep):
@@ -318,13 +320,13 @@ def test_fisher_exact_p_value_and_verdict():
     assert verdict(0.05) == AGREES and verdict(math.nan) == "-"
 
 
-def label(manifest: dict, seeds: int, **settings) -> str:
+def label(manifest: dict, seeds: int, preset: str | None = None, **settings) -> str:
     config = RunConfig(**settings).to_dict()
     runs = [
         RunRecord(f"a-s{seed}", "a", None, seed, Path("."), "finished", None, config)
         for seed in range(seeds)
     ]
-    return row_budget_label(manifest, Row("a", "configuration", runs, None))
+    return row_budget_label(manifest, Row("a", "configuration", runs, None, preset))
 
 
 def test_budget_labels_cannot_be_misread():
@@ -342,6 +344,14 @@ def test_budget_labels_cannot_be_misread():
     assert label(quick, 4, iterations=8000, learning_rate=0.01, reward_scale=0.1) == (
         "quick budget: NOT the thesis budget (8,000 iterations, 4 seeds)"
     )
+    # a preset's own settings are named as the preset's, not as a changed thesis budget
+    assert label(shortened, 50, "fast", iterations=6000, learning_rate=0.005) == (
+        "preset fast: NOT the thesis budget (6,000 iterations, 50 seeds)"
+    )
+    assert label(quick, 5, "fast", iterations=8000, learning_rate=0.01) == (
+        "preset fast, quick budget: NOT the thesis budget (8,000 iterations, 5 seeds)"
+    )
+    assert label(thesis, 50, "thesis") == "thesis settings, 1,000,000 iterations, 50 seeds"
 
 
 def test_export_then_regenerate_gives_the_same_tables(known_sweep, tmp_path, capsys):

@@ -161,6 +161,15 @@ def test_the_progress_line_names_the_budget_as_the_report_does(tmp_path):
     )
     quick = plan_sweep(experiment, tmp_path / "quick", seeds=1, budget="quick")
     assert quick.label == "row [quick budget: NOT the thesis budget (8,000 iterations)]"
+    path.write_text(
+        'experiment = "row"\nseeds = 1\n[settings]\npreset = "fast"\n'
+        '[[configuration]]\nname = "a"\n[[configuration]]\nname = "b"\npreset = "fast-idqn"\n'
+    )
+    presets = plan_sweep(load_experiment(path), tmp_path / "presets", seeds=1)
+    assert presets.presets == ["fast", "fast-idqn"]
+    assert presets.label == (
+        "row [presets fast, fast-idqn: NOT the thesis budget (6,000 iterations)]"
+    )
 
 
 def test_a_run_made_before_a_setting_existed_counts_as_that_settings_default(tmp_path):

@@ -85,6 +85,8 @@ class Configuration:
         start of one net).
     :param thesis: the thesis's numbers, when it has some for this configuration.
     :param description: free text about the configuration.
+    :param preset: the preset its settings start from (``preset = "NAME"`` in its table or in
+        ``[settings]``), which outputs name in its budget label.
     """
 
     name: str
@@ -92,6 +94,7 @@ class Configuration:
     group: str | None = None
     thesis: ThesisResult | None = None
     description: str = ""
+    preset: str | None = None
 
 
 @dataclass(frozen=True)
@@ -160,7 +163,8 @@ def load_experiment(path: str | Path) -> Experiment:
     entries = data.get("configuration", [])
     if not isinstance(entries, list) or not entries:
         raise ConfigError(f"{where}: needs at least one [[configuration]]")
-    configurations = tuple(_configuration(entry, groups, where) for entry in entries)
+    preset = _preset_name(data.get("settings", {}))
+    configurations = tuple(_configuration(entry, groups, preset, where) for entry in entries)
     names = [c.name for c in configurations]
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
@@ -252,7 +256,12 @@ def _groups(entries: Any, where: str) -> dict[str, ThesisResult | None]:
     return groups
 
 
-def _configuration(entry: Any, groups: dict, where: str) -> Configuration:
+def _preset_name(table: Any) -> str | None:
+    """The preset a table of settings names, if any."""
+    return str(table["preset"]) if isinstance(table, dict) and "preset" in table else None
+
+
+def _configuration(entry: Any, groups: dict, preset: str | None, where: str) -> Configuration:
     if not isinstance(entry, dict):
         raise ConfigError(f"{where}: configurations are [[configuration]] tables")
     name = entry.get("name")
@@ -270,6 +279,7 @@ def _configuration(entry: Any, groups: dict, where: str) -> Configuration:
         group=group,
         thesis=None if thesis is None else _thesis(thesis, here),
         description=str(description),
+        preset=_preset_name(entry) or preset,
     )
 
 
@@ -381,28 +391,43 @@ def resolve_settings(
 # --- budgets ----------------------------------------------------------------------------------
 
 
-def budget_text(budget: str, thesis_budget: bool) -> str:
+def budget_text(budget: str, thesis_budget: bool, presets: Sequence[str | None] = ()) -> str:
     """How outputs name a budget: only the thesis's own settings are called the thesis budget.
 
     :param budget: the budget's name in the experiment file.
     :param thesis_budget: whether the runs have the thesis's settings (:func:`is_thesis_budget`).
+    :param presets: the presets the runs' configurations start from; named when every run has
+        one ("preset fast: NOT the thesis budget").
     """
     if thesis_budget:
         return "thesis budget"
+    if presets and all(presets):
+        names = list(dict.fromkeys(str(preset) for preset in presets))
+        source = ("presets " if len(names) > 1 else "preset ") + ", ".join(names)
+        if budget != "thesis":
+            source += f", {budget} budget"
+        return f"{source}: NOT the thesis budget"
     if budget == "thesis":
         return "thesis budget with changed settings: NOT the thesis budget"
     return f"{budget} budget: NOT the thesis budget"
 
 
-def budget_words(budget: str, configs: Sequence[RunConfig], seeds: str = "") -> str:
+def budget_words(
+    budget: str,
+    configs: Sequence[RunConfig],
+    seeds: str = "",
+    presets: Sequence[str | None] = (),
+) -> str:
     """The budget of some runs in words that cannot be misread: "thesis settings, 1,000,000
     iterations", "thesis settings, 300,000 of the thesis's 1,000,000 iterations" (every budget
     setting the thesis's but the iterations), otherwise :func:`budget_text` and the iterations
-    ("quick budget: NOT the thesis budget (8,000 iterations)").
+    ("quick budget: NOT the thesis budget (8,000 iterations)", "preset fast: NOT the thesis
+    budget (6,000 iterations)").
 
     :param budget: the budget's name in the experiment file.
     :param configs: the runs' settings.
     :param seeds: how many seeds, said after the iterations ("50 seeds").
+    :param presets: the presets the runs' configurations start from (:func:`budget_text`).
     """
     low, high = min(c.iterations for c in configs), max(c.iterations for c in configs)
     iterations = f"{low:,}" if low == high else f"{low:,}-{high:,}"
@@ -412,7 +437,7 @@ def budget_words(budget: str, configs: Sequence[RunConfig], seeds: str = "") -> 
         for config in configs
     )
     if not thesis_settings:
-        return f"{budget_text(budget, False)} ({iterations} iterations{seeds})"
+        return f"{budget_text(budget, False, presets)} ({iterations} iterations{seeds})"
     if (low, high) != (DEFAULTS.iterations, DEFAULTS.iterations):
         iterations = f"{iterations} of the thesis's {DEFAULTS.iterations:,}"
     return f"thesis settings, {iterations} iterations{seeds}"

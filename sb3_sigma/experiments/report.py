@@ -299,6 +299,7 @@ class Row:
     kind: str  # "configuration" or "group"
     runs: list[RunRecord]
     thesis: dict | None
+    preset: str | None = None  # the preset the configuration starts from
 
     @property
     def finished(self) -> list[RunRecord]:
@@ -373,7 +374,9 @@ def table_rows(sweep: Sweep) -> list[Row]:
     for entry in sweep.configurations:
         runs = [r for r in sweep.runs if r.configuration == entry["name"]]
         if runs:
-            rows.append(Row(entry["name"], "configuration", runs, entry.get("thesis")))
+            rows.append(
+                Row(entry["name"], "configuration", runs, entry.get("thesis"), entry.get("preset"))
+            )
     for group, thesis in sweep.manifest.get("groups", {}).items():
         runs = [r for r in sweep.runs if r.group == group]
         if runs:
@@ -425,31 +428,42 @@ def row_budget_label(manifest: dict, row: Row) -> str:
     """
     seeds, budget = _seeds_text(row), manifest.get("budget", "?")
     configs = [run.run_config for run in row.runs if run.run_config is not None]
+    presets = [row.preset] if row.preset else []
     if not configs:
-        return f"{budget_text(budget, bool(manifest.get('thesis_budget')))}, {seeds}"
-    return budget_words(budget, configs, seeds)
+        return f"{budget_text(budget, bool(manifest.get('thesis_budget')), presets)}, {seeds}"
+    return budget_words(budget, configs, seeds, presets)
 
 
-def budget_label(manifest: dict) -> str:
+def budget_label(manifest: dict, presets: bool = False) -> str:
     """``thesis budget``, or the budget's name in capitals and that it is not the thesis's (the
     budget named ``thesis`` whose runs change a setting: ``THESIS BUDGET WITH CHANGED
-    SETTINGS``)."""
+    SETTINGS``; ``PRESETS' OWN SETTINGS`` when every run starts from a preset).
+
+    :param manifest: the sweep's manifest.
+    :param presets: whether every configuration starts from a preset.
+    """
     if manifest.get("thesis_budget"):
         return "thesis budget"
-    label = f"{manifest.get('budget', '?').upper()} BUDGET"
-    if manifest.get("budget") == "thesis":
-        label += " WITH CHANGED SETTINGS"
+    budget = manifest.get("budget", "?")
+    if presets:
+        label = "PRESETS' OWN SETTINGS" + (
+            "" if budget == "thesis" else f", {budget.upper()} BUDGET"
+        )
+    else:
+        label = f"{budget.upper()} BUDGET" + (
+            " WITH CHANGED SETTINGS" if budget == "thesis" else ""
+        )
     overrides = manifest.get("overrides") or {}
     if overrides:
         label += " with " + ", ".join(f"{key}={value}" for key, value in overrides.items())
     return f"{label}: {NOT_THESIS_NOTE}"
 
 
-def _header_label(manifest: dict, labels: list[str]) -> str:
+def _header_label(manifest: dict, rows: list[Row], labels: list[str]) -> str:
     """The report's budget line: the rows' labels when all have the thesis's settings."""
     if labels and all(label.startswith("thesis settings") for label in labels):
         return "; ".join(dict.fromkeys(labels))
-    return budget_label(manifest)
+    return budget_label(manifest, presets=bool(rows) and all(row.preset for row in rows))
 
 
 def _p_text(p_value: float) -> str:
@@ -500,7 +514,7 @@ def markdown_table(sweep: Sweep, rows: list[Row], figures: dict[str, str]) -> st
     lines = [
         f"# {manifest.get('title', sweep.name)}{against_thesis}",
         "",
-        f"**{_header_label(manifest, labels)}.**",
+        f"**{_header_label(manifest, rows, labels)}.**",
         "",
         f"Experiment `{sweep.name}`, budget `{manifest.get('budget')}`, engine "
         f"`{manifest.get('engine')}`. Mean final reward = mean over runs of each run's final "

@@ -157,7 +157,14 @@ class SweepPlan:
     def label(self) -> str:
         """The progress line's name: the experiment and its budget in words that cannot be
         misread (``table8.1 [thesis settings, 500,000 of the thesis's 1,000,000 iterations]``)."""
-        return f"{self.experiment.name} [{budget_words(self.budget, list(self.configs.values()))}]"
+        words = budget_words(self.budget, list(self.configs.values()), presets=self.presets)
+        return f"{self.experiment.name} [{words}]"
+
+    @property
+    def presets(self) -> list[str | None]:
+        """The preset each run's configuration starts from (``None``: none)."""
+        preset = {c.name: c.preset for c in self.experiment.configurations}
+        return [preset[spec.configuration] for spec in self.runs]
 
     def process_size(self, configuration: str) -> int:
         """The most seeds of ``configuration`` one process trains (one for a forced start that
@@ -230,7 +237,8 @@ def plan_sweep(
                 "seed": seed,
                 "budget": budget,
                 "thesis_budget": thesis,
-                "note": budget_text(budget, thesis) + ("" if thesis else f" ({NOT_THESIS_NOTE})"),
+                "note": budget_text(budget, thesis, [configuration.preset])
+                + ("" if thesis else f" ({NOT_THESIS_NOTE})"),
             }
             runs.append(
                 RunSpec(name, configuration.name, seed, tuple(arguments), str(out_dir / name),
@@ -675,6 +683,7 @@ def _merge_configurations(previous: list[dict], experiment: Experiment, used: se
                 "group": c.group,
                 "description": c.description,
                 "thesis": None if c.thesis is None else asdict(c.thesis),
+                "preset": c.preset,
             }
     order = [c.name for c in experiment.configurations]
     return sorted(
@@ -1294,7 +1303,7 @@ def main(args: argparse.Namespace) -> int:
         args.seeds_per_process,
     )  # fmt: skip
     summary = run_sweep(plan, args.engine, args.jobs, args.scheduler, from_export=args.from_export)
-    budget = budget_text(plan.budget, plan.thesis_budget)
+    budget = budget_text(plan.budget, plan.thesis_budget, plan.presets)
     imported = f" ({summary.imported} copied from {args.from_export})" if summary.imported else ""
     print(
         f"{experiment.name} ({budget}): {summary.finished} finished now, {summary.skipped} "
