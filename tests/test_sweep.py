@@ -723,3 +723,8 @@ def test_a_sweep_on_a_fresh_clone_continues_from_the_committed_export(tmp_path, 
     assert "a-s2/results.json" in exported
     table = (export / "report" / "tiny.md").read_text()
     assert "| a | 3 |" in table
+    first, last = (json.loads(committed["sweep.json"]), json.loads(exported["sweep.json"]))
+    for seed in (0, 1):  # the copied runs keep the export's record of how they were trained
+        record = first["runs"][f"a-s{seed}"]
+        assert record["wall_seconds"] > 0 and record["attempts"] == 1
+        assert last["runs"][f"a-s{seed}"] == record

@@ -587,10 +587,16 @@ class Manifest:
     Only the process driving the sweep writes it, atomically, whenever something changes.
     """
 
-    def __init__(self, plan: SweepPlan, engine: str) -> None:
+    def __init__(self, plan: SweepPlan, engine: str, imported: dict[str, dict] | None = None):
+        """
+        :param imported: the export's records of the runs copied from it (wall time, process,
+            attempts), kept for the runs this manifest has no record of.
+        """
         self.path = plan.out_dir / MANIFEST
         previous = self._read_previous()
         self.runs: dict[str, dict] = previous.get("runs", {})
+        for name, record in (imported or {}).items():
+            self.runs.setdefault(name, dict(record))
         experiment = plan.experiment
         self.header = {
             "experiment": experiment.name,
@@ -728,7 +734,7 @@ def changed_settings(plan: SweepPlan, spec: RunSpec, run_dir: Path) -> list[str]
     ]
 
 
-def import_finished(plan: SweepPlan, export_dir: str | Path) -> list[str]:
+def import_finished(plan: SweepPlan, export_dir: str | Path) -> dict[str, dict]:
     """Copy the finished runs of an export (``sb3-sigma report --export``, e.g. the committed
     ``experiments/results/table9.1``) into the sweep folder, so that a sweep continued from a
     fresh clone skips them and its next export keeps them.
@@ -737,16 +743,19 @@ def import_finished(plan: SweepPlan, export_dir: str | Path) -> list[str]:
     of them: ``results.json``, ``config.json`` and :data:`CURVE_FILE`); nothing is written
     unless every finished run of the export was made with the plan's settings.
 
-    :return: the names of the runs copied.
+    :return: the runs copied, each with the export's manifest record of it (wall time,
+        process, attempts).
     :raises SweepError: no export there, an exported run of other settings, or a run finished
         in the export that the sweep folder has started too.
     """
     export = Path(export_dir)
-    if not (export / MANIFEST).is_file():
+    try:
+        records = json.loads((export / MANIFEST).read_text()).get("runs", {})
+    except (OSError, json.JSONDecodeError, AttributeError):
         raise SweepError(
-            f"--from-export {export} has no {MANIFEST}; give a folder written by "
+            f"--from-export {export} has no readable {MANIFEST}; give a folder written by "
             "sb3-sigma report --export"
-        )
+        ) from None
     finished = [s for s in plan.runs if RunFolder(export / s.name).results.is_file()]
     for spec in finished:
         changed = changed_settings(plan, spec, export / spec.name)
@@ -772,7 +781,7 @@ def import_finished(plan: SweepPlan, export_dir: str | Path) -> list[str]:
         for origin, copy in [*pairs, (source.path / CURVE_FILE, target.path / CURVE_FILE)]:
             if origin.is_file():
                 shutil.copyfile(origin, copy)
-    return [spec.name for spec in todo]
+    return {spec.name: records.get(spec.name, {}) for spec in todo}
 
 
 # --- progress ---------------------------------------------------------------------------------
@@ -945,9 +954,9 @@ def run_sweep(
     plan.out_dir.mkdir(parents=True, exist_ok=True)
     with _sweep_lock(plan.out_dir):
         check_consistent(plan)
-        imported = import_finished(plan, from_export) if from_export is not None else []
+        imported = import_finished(plan, from_export) if from_export is not None else {}
         shutil.copyfile(plan.experiment.path, plan.out_dir / "experiment.toml")
-        manifest = Manifest(plan, engine)
+        manifest = Manifest(plan, engine, imported)
         manifest.save()
         todo = [s for s in plan.runs if manifest.runs[s.name]["status"] != "finished"]
         summary = SweepSummary(skipped=len(plan.runs) - len(todo), imported=len(imported))
