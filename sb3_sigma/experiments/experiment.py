@@ -86,7 +86,7 @@ class Configuration:
     :param thesis: the thesis's numbers, when it has some for this configuration.
     :param description: free text about the configuration.
     :param preset: the preset its settings start from (``preset = "NAME"`` in its table or in
-        ``[settings]``), which outputs name in its budget label.
+        ``[settings]``), which the outputs name in its budget label.
     """
 
     name: str
