@@ -706,6 +706,7 @@ def test_a_sweep_on_a_fresh_clone_continues_from_the_committed_export(tmp_path, 
                        cwd=tmp_path)  # fmt: skip
     assert result.returncode == 0, result.stderr
     assert f"1 finished now, 2 already finished (2 copied from {export})" in result.stdout
+    assert "tiny (quick budget: NOT the thesis budget (100 iterations)): 1 fin" in result.stdout
     for seed in (0, 1):  # the committed runs, as they were: not trained again
         for name in ("results.json", "config.json", "eval.csv.gz"):
             assert (out / f"a-s{seed}" / name).read_bytes() == committed[f"a-s{seed}/{name}"]

@@ -154,11 +154,16 @@ class SweepPlan:
     batch_arguments: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     @property
+    def budget_words(self) -> str:
+        """The budget in words that cannot be misread, as the report says it (``thesis
+        settings, 500,000 of the thesis's 1,000,000 iterations``)."""
+        return budget_words(self.budget, list(self.configs.values()), presets=self.presets)
+
+    @property
     def label(self) -> str:
-        """The progress line's name: the experiment and its budget in words that cannot be
-        misread (``table8.1 [thesis settings, 500,000 of the thesis's 1,000,000 iterations]``)."""
-        words = budget_words(self.budget, list(self.configs.values()), presets=self.presets)
-        return f"{self.experiment.name} [{words}]"
+        """The progress line's name: the experiment and its budget
+        (``table8.1 [thesis settings, 500,000 of the thesis's 1,000,000 iterations]``)."""
+        return f"{self.experiment.name} [{self.budget_words}]"
 
     @property
     def presets(self) -> list[str | None]:
@@ -1312,12 +1317,12 @@ def main(args: argparse.Namespace) -> int:
         args.seeds_per_process,
     )  # fmt: skip
     summary = run_sweep(plan, args.engine, args.jobs, args.scheduler, from_export=args.from_export)
-    budget = budget_text(plan.budget, plan.thesis_budget, plan.presets)
     imported = f" ({summary.imported} copied from {args.from_export})" if summary.imported else ""
     print(
-        f"{experiment.name} ({budget}): {summary.finished} finished now, {summary.skipped} "
-        f"already finished{imported}, {summary.failed} failed, of {len(plan.runs)} runs in "
-        f"{duration_text(summary.wall_seconds)}; manifest {plan.out_dir / MANIFEST}"
+        f"{experiment.name} ({plan.budget_words}): {summary.finished} finished now, "
+        f"{summary.skipped} already finished{imported}, {summary.failed} failed, of "
+        f"{len(plan.runs)} runs in {duration_text(summary.wall_seconds)}; manifest "
+        f"{plan.out_dir / MANIFEST}"
     )
     for name, error in summary.failures.items():
         log = plan.out_dir / "logs" / f"{summary.logs.get(name, name)}.err"
