@@ -1,10 +1,11 @@
 """Evaluate a finished run: load its SB3 models, rebuild the greedy joint policy and report it.
 
-    python evaluate.py runs/<name> [--episodes 10000] [--seed 0] [--json]
+    python evaluate.py runs/<name> [--best] [--episodes 10000] [--seed 0] [--json]
 
 (also ``python -m sb3_sigma.evaluate`` and the ``sb3-sigma-evaluate`` console script). Prints the
 mean reward over the simulated episodes, the exact value, whether the policy is optimal (when the
-optimum is known or computable) and an equilibrium, and each agent's policy.
+optimum is known or computable) and an equilibrium, and each agent's policy. ``--best`` evaluates
+the networks of the run's best evaluation (``best_models/``) instead of the final ones.
 """
 
 from __future__ import annotations
@@ -25,6 +26,11 @@ PROG = "evaluate.py"
 def build_parser(prog: str = PROG) -> ArgumentParser:
     p = ArgumentParser(prog=prog, description=__doc__.split("\n")[0])
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run folder written by train.py")
+    p.add_argument(
+        "--best", action="store_true",
+        help="the networks of the evaluation with the highest exact value during training "
+        "(best_models/), not the final ones",
+    )  # fmt: skip
     p.add_argument("--episodes", type=positive_int, default=10_000, help="(%(default)s)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="simulation seed (%(default)s)")
     p.add_argument(
@@ -39,7 +45,7 @@ def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
     args = build_parser(prog).parse_args(argv)
     from .learning.learners import load_run  # here, so that --help and flag errors stay light
 
-    run = load_run(args.run_dir, max_memory=args.max_memory)
+    run = load_run(args.run_dir, max_memory=args.max_memory, best=args.best)
     problem, horizon = run.problem, run.config.horizon
     policy = run.greedy_policy()
     optimum = known_optimum(problem, horizon, run.config.optimum)
@@ -58,6 +64,7 @@ def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
     if args.json:
         payload = {
             "run": str(args.run_dir),
+            "models": "best" if args.best else "final",
             "episodes": args.episodes,
             **result,
             "optimum": optimum,
@@ -65,7 +72,7 @@ def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
         }
         print(json.dumps(payload))
         return 0
-    print(f"run:          {args.run_dir}")
+    print(f"run:          {args.run_dir}" + (" (best models)" if args.best else ""))
     print(f"mean reward:  {result['mean_reward']:.4f} (std {result['std_reward']:.3f}, "
           f"{args.episodes} episodes, seed {args.seed})")  # fmt: skip
     print(f"exact value:  {result['exact_value']:.6f}")

@@ -86,21 +86,32 @@ def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
             f"{run.path}: final mean reward {result['mean_reward']:.3f} over "
             f"{result['final_episodes']} episodes, exact value {result['exact_value']:.4f}, "
             f"optimal {'unknown' if result['optimal'] is None else result['optimal']}, "
-            f"equilibrium {result['equilibrium']}"
+            f"equilibrium {result['equilibrium']}; {best_words(result['best'])}"
         )
     if trainer.n_seeds > 1:
         print(batch_summary(trainer.folder.path, results))
     return 0
 
 
+def best_words(best: dict) -> str:
+    """What a run's printed line says of its best evaluation (``results.json``'s ``"best"``)."""
+    optimal = "" if best["optimal"] is None else f", optimal {best['optimal']}"
+    return (
+        f"best models (best_models/): exact value {best['exact_value']:.4f} at iteration "
+        f"{best['iteration']}{optimal}"
+    )
+
+
 def batch_summary(folder, results: Sequence[dict]) -> str:
-    """One line about a batch's seeds: how many are optimal, the best and worst exact values."""
+    """One line about a batch's seeds: how many are optimal (at the end and at their best
+    evaluation), the best and worst exact values."""
     exact = [result["exact_value"] for result in results]
     optimal = sum(bool(result["optimal"]) for result in results)
+    best_optimal = sum(bool(result["best"]["optimal"]) for result in results)
     known = results[0]["optimum"] is not None
     return (
         f"{folder}: {len(results)} seeds, "
-        + (f"{optimal} optimal, " if known else "")
+        + (f"{optimal} optimal ({best_optimal} by their best models), " if known else "")
         + f"exact value best {max(exact):.4f}, worst {min(exact):.4f}, mean "
         f"{sum(exact) / len(exact):.4f}"
     )

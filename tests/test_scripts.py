@@ -98,6 +98,29 @@ def test_evaluate_reports_the_saved_policy(finished_run):
     assert "exact value:" in text and "equilibrium:" in text and "agent 1:" in text
 
 
+def test_best_models_are_those_of_the_evaluation_of_highest_exact_value(finished_run):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    cwd, run_dir, result = finished_run
+    results = json.loads((run_dir / "results.json").read_text())
+    best = results["best"]
+    assert sorted(p.name for p in (run_dir / "best_models").iterdir()) == sorted(
+        p.name for p in (run_dir / "models").iterdir()
+    )
+    events = EventAccumulator(str(run_dir / "tb"))
+    events.Reload()
+    curve = {e.step: e.value for e in events.Scalars("eval/exact_value")}  # float32
+    first_best = min(step for step, value in curve.items() if value == max(curve.values()))
+    assert best["iteration"] == first_best
+    assert best["exact_value"] == pytest.approx(curve[first_best], rel=1e-6)
+    assert best["exact_value"] > results["exact_value"]  # seed 4 ends below its best
+    assert f"best models (best_models/): exact value {best['exact_value']:.4f}" in result.stdout
+    payload = json.loads(run("evaluate.py", run_dir, "--best", "--json", cwd=cwd).stdout)
+    assert payload["models"] == "best"
+    assert payload["exact_value"] == pytest.approx(best["exact_value"], abs=1e-9)
+    assert (payload["optimal"], payload["equilibrium"]) == (best["optimal"], best["equilibrium"])
+
+
 def test_an_optimum_given_where_none_is_computable_judges_the_runs(tmp_path):
     # discounted Dec-Tiger has no published optimum, and at h = 4 it is too large to enumerate
     flags = [*TINY, "--horizon", "4", "--discount", "0.9", "--learner", "idqn",
@@ -146,6 +169,10 @@ def test_evaluate_rejects_missing_incomplete_and_mismatched_runs(finished_run, t
     for name in ("config.json", "results.json"):
         (broken / name).write_bytes((run_dir / name).read_bytes())
     (broken / "models").mkdir()
+    assert_one_line_error(
+        run("evaluate.py", broken, "--best", cwd=cwd, check=False),
+        "has no best_models/", "without --best",
+    )  # fmt: skip
     assert_one_line_error(
         run("evaluate.py", broken, cwd=cwd, check=False), "agent0_t0.zip is missing"
     )
@@ -230,6 +257,7 @@ def test_killed_run_resumes_to_exactly_the_same_numbers(tmp_path):
     resumed = json.loads((tmp_path / "runs" / "killed" / "results.json").read_text())
     for key in ("mean_reward", "std_reward", "exact_value", "optimal", "equilibrium", "iterations"):
         assert resumed[key] == whole[key], key
+    assert resumed["best"] == whole["best"]
     finished = run("train.py", "--resume", tmp_path / "runs" / "killed", cwd=tmp_path, check=False)
     assert_one_line_error(finished, "already finished")
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator

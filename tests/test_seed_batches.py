@@ -167,8 +167,9 @@ def test_forced_starts_train_in_a_batch_as_alone(tmp_path, net, sparse_inputs):
     assert [result["run"] for result in results] == [folder.name for folder in batch.runs]
     for k, (result, folder) in enumerate(zip(results, batch.runs, strict=True)):
         alone = lone[k]
-        for key in ("iterations", "force_phase_iterations", "exact_value", "mean_reward"):
+        for key in ("iterations", "force_phase_iterations", "exact_value", "mean_reward", "best"):
             assert result[key] == alone[key], key
+        assert result["best"]["iteration"] > result["force_phase_iterations"]
         assert result["seeds_in_process"] == 6
         mine = saved_learners(folder.path)
         theirs = saved_learners(tmp_path / "lone" / alone["run"])
@@ -239,6 +240,8 @@ def test_a_killed_batch_resumes_to_each_seed_alone(tmp_path):
         for key in ("mean_reward", "std_reward", "optimal", "equilibrium", "iterations"):
             assert mine[key] == lone[key], key
         assert mine["exact_value"] == pytest.approx(lone["exact_value"], rel=1e-12)
+        assert mine["best"]["iteration"] == lone["best"]["iteration"]
+        assert (folder / "best_models" / "agent0_t0.zip").is_file()
         curves = []
         for name in (f"lone-s{seed}", f"pair-s{seed}"):
             events = EventAccumulator(str(tmp_path / "runs" / name / "tb"))

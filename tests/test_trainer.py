@@ -176,6 +176,10 @@ def test_forcing_phase_reaches_the_forced_policy_then_learns(tmp_path):
     assert results["force_phase_iterations"] == ended < 3_000
     assert results["iterations"] == ended + 20
     assert trainer.memory.size == 20  # the memory restarted with the true reward
+    # no evaluation after the forcing phase but the final one: the forced policy is never best
+    assert results["best"]["iteration"] == ended + 20
+    assert results["best"]["exact_value"] == results["exact_value"]
+    assert trainer.runs[0].model(1, 2, best=True).is_file()
 
 
 def test_reachable_follows_checks_only_reached_histories():

@@ -133,17 +133,23 @@ def build_learners(
 
 
 def load_learners(
-    folder: RunFolder, views: Sequence[Sequence[AgentTimestepView]]
+    folder: RunFolder, views: Sequence[Sequence[AgentTimestepView]], best: bool = False
 ) -> list[list[NextStepDQN]]:
-    """Every ``models/agent{i}_t{t}.zip`` loaded with SB3's loader, successors linked.
+    """Every ``models/agent{i}_t{t}.zip`` (with ``best``: ``best_models/``) loaded with SB3's
+    loader, successors linked.
 
     :raises RunError: a model is missing, unreadable, or does not fit the views.
     """
+    if best and not folder.best_models.is_dir():
+        raise RunError(
+            f"{folder.path} has no {folder.best_models.name}/ (it was trained before runs kept "
+            "the networks of their best evaluation); evaluate its final models, without --best"
+        )
     learners = []
     for i, chain in enumerate(views):
         row = []
         for t, view in enumerate(chain):
-            path = folder.model(i, t)
+            path = folder.model(i, t, best)
             if not path.is_file():
                 raise RunError(
                     f"{path} is missing: the run has not finished (resume it with "
@@ -176,11 +182,13 @@ class SavedRun:
         return greedy_policy(self.problem, layouts_of(self.views), self.learners)
 
 
-def load_run(run_dir: str | Path, max_memory: float | None = None) -> SavedRun:
+def load_run(run_dir: str | Path, max_memory: float | None = None, best: bool = False) -> SavedRun:
     """Load the learners of a run folder, after checking that they and an exact evaluation fit
     in memory.
 
     :param max_memory: GB the evaluation may use (default: the memory available).
+    :param best: load the networks of the run's best evaluation (``best_models/``), not the
+        final ones.
     :raises RunError: the folder, its config or a model is missing or does not fit.
     :raises TooLargeError: evaluating the run would need more memory than allowed.
     """
@@ -196,4 +204,4 @@ def load_run(run_dir: str | Path, max_memory: float | None = None) -> SavedRun:
     problem = load_problem(config.problem, config.discount)
     check_evaluation_size(problem, config, max_memory)
     views = build_views(problem, config)
-    return SavedRun(config, problem, views, load_learners(folder, views))
+    return SavedRun(config, problem, views, load_learners(folder, views, best))

@@ -1,7 +1,9 @@
 """Run folders: ``runs/<name>/``, and everything written into them.
 
 A run folder holds ``config.json`` (the settings), ``command.txt`` (the command line), ``tb/``
-(TensorBoard events), ``models/agent{i}_t{t}.zip`` (one standard SB3 zip per learner),
+(TensorBoard events), ``models/agent{i}_t{t}.zip`` (one standard SB3 zip per learner, at the end),
+``best_models/agent{i}_t{t}.zip`` (the same, of the evaluation with the highest exact value, as
+SB3's ``EvalCallback`` keeps ``best_model.zip``),
 ``checkpoint.pt`` (when checkpoints are on), ``progress.json`` (while it trains: how far,
 rewritten at every evaluation), ``results.json`` (the final evaluation, or the ``"diverged"``
 status) and, for runs of a sweep, ``sweep_run.json``. A run trained in a batch of seeds
@@ -90,8 +92,14 @@ class RunFolder:
         """What a sweep records about the run (written by the sweep, read by reports)."""
         return self.path / "sweep_run.json"
 
-    def model(self, agent: int, t: int) -> Path:
-        return self.models / f"agent{agent}_t{t}.zip"
+    @property
+    def best_models(self) -> Path:
+        """``best_models/``: the networks of the evaluation with the highest exact value."""
+        return self.path / "best_models"
+
+    def model(self, agent: int, t: int, best: bool = False) -> Path:
+        """The zip of learner (``agent``, ``t``): final, or of the best evaluation."""
+        return (self.best_models if best else self.models) / f"agent{agent}_t{t}.zip"
 
     # --- writing ------------------------------------------------------------------------------
     def ensure_new(self) -> None:
@@ -115,13 +123,14 @@ class RunFolder:
     def write_results(self, results: dict) -> None:
         atomic_write_text(self.results, json.dumps(results, indent=2) + "\n")
 
-    def save_models(self, learners: Sequence[Sequence], k: int = 0) -> None:
+    def save_models(self, learners: Sequence[Sequence], k: int = 0, best: bool = False) -> None:
         """Seed ``k``'s networks (of learners holding a batch of seeds), one standard SB3 zip
-        per (agent, timestep), each replaced atomically."""
-        self.models.mkdir(parents=True, exist_ok=True)
+        per (agent, timestep), each replaced atomically: into ``models/``, or with ``best``
+        into ``best_models/``."""
+        (self.best_models if best else self.models).mkdir(parents=True, exist_ok=True)
         for i, chain in enumerate(learners):
             for t, learner in enumerate(chain):
-                final = self.model(i, t)
+                final = self.model(i, t, best)
                 partial = final.with_name(final.stem + ".partial.zip")
                 learner.save_seed(k, partial)
                 os.replace(partial, final)

@@ -15,7 +15,10 @@ One iteration (SPEC section 3, thesis Alg. 4, DESIGN "the data's path"):
    ``gradient_steps`` gradient steps (one in the thesis); every ``target_update_interval``
    iterations all target networks are copied (or moved a fraction ``tau`` of the way).
 5. **Watch.** Every ``eval_interval`` iterations: the greedy plan's exact value, a simulated
-   mean, whether it is optimal and an equilibrium, TD losses and speed, to TensorBoard.
+   mean, whether it is optimal and an equilibrium, TD losses and speed, to TensorBoard. The
+   networks of the evaluation with the highest exact value so far go to ``best_models/`` (as
+   SB3's ``EvalCallback`` keeps ``best_model.zip``; the value is exact, so the choice is free of
+   evaluation noise), and ``results.json`` names it under ``"best"``.
 
 **K seeds at once** (``train.py --seeds 0-49``). Every step above runs for all K seeds in one
 array operation (the learners hold the K seeds' networks as stacked parameters, the memory holds
@@ -65,6 +68,13 @@ from .runs import RunFolder
 
 #: ``Trainer.train``'s ``on_evaluation``: ``(trainer, evaluations per seed)``.
 EvaluationCallback = Callable[["Trainer", list[dict | None]], None]
+
+#: An evaluation is the new best when its exact value beats the best so far by more than this
+#: (relative to max(1, |best|)): float noise never replaces it, the earliest of equal ones stays.
+BEST_MARGIN = 1e-9
+
+#: What ``results.json``'s ``"best"`` keeps of the best evaluation, besides its iteration.
+BEST_KEYS = ("exact_value", "optimal", "equilibrium")
 
 #: What a run that diverged can change; the one line of a divergence names them.
 DIVERGENCE_FIXES = "lower --learning-rate or --reward-scale, or set --max-grad-norm or --loss huber"
@@ -139,6 +149,8 @@ class Trainer:
         self.loss_sums = np.zeros((K, n, h))
         self.loss_counts = np.zeros(K, dtype=np.int64)
         self.history: list[list[dict]] = [[] for _ in range(K)]
+        #: per seed, its best evaluation after its forcing phase (``None``: none yet)
+        self.best: list[dict | None] = [None] * K
 
     @classmethod
     def create(
@@ -347,6 +359,23 @@ class Trainer:
             evaluations[k] = result
         return evaluations
 
+    def _keep_if_best(self, k: int, iteration: int, evaluation: dict, save: bool = True) -> None:
+        """Make ``evaluation`` (at ``iteration``) seed ``k``'s best when its exact value beats
+        the best so far, saving the networks into ``best_models/`` (with ``save``: they are
+        those of ``iteration``). Evaluations of the forcing phase never count: the forced
+        policy is not the seed's own."""
+        ended = self.force_ended_at[k]
+        if ended is None or iteration <= ended:
+            return
+        best, value = self.best[k], evaluation["exact_value"]
+        if best is not None and value <= best["exact_value"] + BEST_MARGIN * max(
+            1.0, abs(best["exact_value"])
+        ):
+            return
+        if save:
+            self.runs[k].save_models(self.learners, k, best=True)
+        self.best[k] = {"iteration": iteration, **{key: evaluation[key] for key in BEST_KEYS}}
+
     def _maybe_end_forcing(self) -> None:
         """End the forcing phase of every seed whose greedy policy follows the forced one (once
         its memory holds ``learning_starts`` episodes), or that has been forced for
@@ -480,6 +509,7 @@ class Trainer:
         self.loss_counts[:] = 0
         for k in self.active:
             self.history[k].append({"iteration": step, **evaluations[k]})
+            self._keep_if_best(k, step, evaluations[k])
         running = [evaluations[k] for k in self.active]
         bar.set_postfix(progress_fields(running, self.n_seeds, sum(self.finished)))
         return evaluations
@@ -497,6 +527,7 @@ class Trainer:
                 self.results[k] = written
                 continue
             run.save_models(self.learners, k)
+            self._keep_if_best(k, self.iteration, evaluations[k])  # when not evaluated before
             result = {
                 "run": run.name,
                 "status": "finished",
@@ -507,6 +538,7 @@ class Trainer:
                 "wall_seconds": round(self.wall_seconds, 3),
                 "seeds_in_process": self.n_seeds,
                 "force_phase_iterations": self.force_ended_at[k] if self.forced else None,
+                "best": self.best[k],
                 "thesis_budget": is_thesis_budget(self.config),
             }
             run.write_results(result)
@@ -563,6 +595,10 @@ class Trainer:
         self.loss_sums = state["loss_sums"]
         self.loss_counts = np.broadcast_to(state["loss_counts"], (self.n_seeds,)).astype(np.int64)
         self.history = state["history"]
+        self.best = [None] * self.n_seeds
+        for k, entries in enumerate(self.history):  # the choices made up to the checkpoint
+            for entry in entries:
+                self._keep_if_best(k, entry["iteration"], entry, save=False)
         self._previous_seconds = float(state["wall_seconds"])
 
 
