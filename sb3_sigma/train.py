@@ -86,15 +86,18 @@ def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
             f"{run.path}: final mean reward {result['mean_reward']:.3f} over "
             f"{result['final_episodes']} episodes, exact value {result['exact_value']:.4f}, "
             f"optimal {'unknown' if result['optimal'] is None else result['optimal']}, "
-            f"equilibrium {result['equilibrium']}; {best_words(result['best'])}"
+            f"equilibrium {result['equilibrium']}; {best_words(result.get('best'))}"
         )
     if trainer.n_seeds > 1:
         print(batch_summary(trainer.folder.path, results))
     return 0
 
 
-def best_words(best: dict) -> str:
-    """What a run's printed line says of its best evaluation (``results.json``'s ``"best"``)."""
+def best_words(best: dict | None) -> str:
+    """What a run's printed line says of its best evaluation (``results.json``'s ``"best"``;
+    ``None`` for a seed of a resumed batch that finished under a version without it)."""
+    if best is None:
+        return "no best models (finished before runs kept them)"
     optimal = "" if best["optimal"] is None else f", optimal {best['optimal']}"
     return (
         f"best models (best_models/): exact value {best['exact_value']:.4f} at iteration "
@@ -107,7 +110,7 @@ def batch_summary(folder, results: Sequence[dict]) -> str:
     evaluation), the best and worst exact values."""
     exact = [result["exact_value"] for result in results]
     optimal = sum(bool(result["optimal"]) for result in results)
-    best_optimal = sum(bool(result["best"]["optimal"]) for result in results)
+    best_optimal = sum(bool((result.get("best") or {}).get("optimal")) for result in results)
     known = results[0]["optimum"] is not None
     return (
         f"{folder}: {len(results)} seeds, "

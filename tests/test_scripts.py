@@ -305,3 +305,14 @@ def test_divergence_stops_the_run_and_keeps_what_was_written(tmp_path):
     assert [e.step for e in events.Scalars("eval/exact_value")][-1] < at
     resumed = run("train.py", "--resume", folder, cwd=tmp_path, check=False)
     assert_one_line_error(resumed, "already", "diverged")
+
+
+def test_results_written_before_best_models_are_still_summarised():
+    from sb3_sigma.train import batch_summary, best_words
+
+    old = {"exact_value": 5.190812, "optimal": True, "optimum": 5.190812}  # no "best"
+    new = {**old, "exact_value": 2.455, "optimal": False, "best": {**old, "iteration": 500}}
+    new["best"].update(equilibrium=True)
+    assert best_words(None) == "no best models (finished before runs kept them)"
+    assert best_words(new["best"]).endswith("exact value 5.1908 at iteration 500, optimal True")
+    assert batch_summary("b", [old, new]).startswith("b: 2 seeds, 1 optimal (1 by their best")
