@@ -17,9 +17,12 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
-from collections.abc import Callable, Iterator, Sequence
+import threading
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
+from typing import Any
 
 from .errors import UsageError, UserError
 
@@ -68,6 +71,25 @@ def run_program(main_fn: Callable[..., int | None], prog: str) -> int:
     """Run ``main_fn(argv, prog=prog)`` on ``sys.argv`` under :func:`user_errors`: the program
     name appears in its usage, its error lines and what it records of its command line."""
     return run_cli(lambda argv: main_fn(argv, prog=prog), prog=prog)
+
+
+@contextmanager
+def signal_handlers(handlers: Mapping[int, Any]) -> Iterator[None]:
+    """Install ``handlers`` (signal number -> handler, or ``signal.SIG_IGN``) while the block runs,
+    and put the previous ones back after it. Python installs handlers only in the main thread;
+    elsewhere the block runs with the handlers as they are.
+
+    :param handlers: e.g. ``{signal.SIGTERM: handler}``.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {signum: signal.signal(signum, handler) for signum, handler in handlers.items()}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 class ArgumentParser(argparse.ArgumentParser):

@@ -218,6 +218,34 @@ def test_user_errors_helper_in_process(capsys):
     assert run_cli(lambda argv: None, []) == 0
 
 
+def test_signal_handlers_are_installed_for_the_block_and_put_back():
+    import os
+    import signal
+    import threading
+
+    from sb3_sigma.console import signal_handlers
+
+    received = []
+    before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    with signal_handlers({signal.SIGTERM: lambda signum, frame: received.append(signum),
+                          signal.SIGINT: signal.SIG_IGN}):  # fmt: skip
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        os.kill(os.getpid(), signal.SIGTERM)  # delivered to the main thread's handler
+        os.kill(os.getpid(), signal.SIGINT)  # ignored: no KeyboardInterrupt
+    assert received == [signal.SIGTERM]
+    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before
+
+    def elsewhere():  # outside the main thread Python installs nothing: the block still runs
+        with signal_handlers({signal.SIGTERM: signal.SIG_IGN}):
+            received.append("ran")
+
+    thread = threading.Thread(target=elsewhere)
+    thread.start()
+    thread.join()
+    assert received == [signal.SIGTERM, "ran"]
+    assert signal.getsignal(signal.SIGTERM) == before[0]
+
+
 def test_lenient_flag_loads_madp_example():
     example = PROBLEMS / "example.dpomdp"
     if not example.is_file():

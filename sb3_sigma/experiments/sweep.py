@@ -51,7 +51,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from ..console import duration_text, positive_int
+from ..console import duration_text, positive_int, signal_handlers
 from ..errors import ConfigError, RunError, SweepError
 from ..learning.config import (
     DEFAULTS,
@@ -883,36 +883,19 @@ class Interrupted(Exception):
     """Ctrl-C or SIGTERM reached the sweep."""
 
 
-@contextlib.contextmanager
-def _uninterruptible() -> Iterator[None]:
+def _uninterruptible() -> contextlib.AbstractContextManager[None]:
     """Ignore further Ctrl-C and SIGTERM while the stopped runs end (at most a few seconds)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    return signal_handlers({signal.SIGINT: signal.SIG_IGN, signal.SIGTERM: signal.SIG_IGN})
 
 
-@contextlib.contextmanager
-def _interruptible() -> Iterator[None]:
+def _interruptible() -> contextlib.AbstractContextManager[None]:
     """SIGTERM raises :class:`Interrupted` in the main thread, as Ctrl-C raises
     KeyboardInterrupt."""
 
     def handler(signum, frame):
         raise Interrupted(signal.Signals(signum).name)
 
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    return signal_handlers({signal.SIGTERM: handler})
 
 
 @dataclass

@@ -39,7 +39,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ..console import duration_text, non_negative_int, positive_int, unit_fraction
+from ..console import (
+    duration_text,
+    non_negative_int,
+    positive_int,
+    signal_handlers,
+    unit_fraction,
+)
 from ..errors import ConfigError
 from ..learning.config import (
     DEFAULTS,
@@ -698,7 +704,7 @@ class Interrupts:
 
     def installed(self) -> contextlib.AbstractContextManager[None]:
         """This handler for SIGINT in the block (where the main thread runs it)."""
-        return sigint_handler(self.handler)
+        return signal_handlers({signal.SIGINT: self.handler})
 
 
 class Objective:
@@ -830,23 +836,7 @@ def run_workers(setup: TuneSetup) -> list[int]:
 
 def ignored_interrupts() -> contextlib.AbstractContextManager[None]:
     """Ignore Ctrl-C while the block runs (writing the outputs of a stopped tune)."""
-    return sigint_handler(signal.SIG_IGN)
-
-
-@contextlib.contextmanager
-def sigint_handler(handler: Any) -> Iterator[None]:
-    """``handler`` for SIGINT while the block runs, where the main thread runs it (elsewhere
-    Python cannot install one: the block runs unchanged)."""
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGINT, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    return signal_handlers({signal.SIGINT: signal.SIG_IGN})
 
 
 # --- the outputs ------------------------------------------------------------------------------
