@@ -4,10 +4,12 @@ from pathlib import Path
 
 import pytest
 
-from sb3_sigma.experiments.report import write_report
+from sb3_sigma.experiments.report import write_report, write_summary
 
 RESULTS = Path(__file__).resolve().parents[1] / "experiments" / "results"
 TABLES = sorted(path.parent.name for path in RESULTS.glob("*/sweep.json"))
+#: the thesis tables' exports, which ``experiments/results/summary`` puts in one table
+THESIS_TABLES = [table for table in TABLES if table.startswith("table")]
 
 
 @pytest.mark.parametrize("table", TABLES)
@@ -17,6 +19,17 @@ def test_the_report_regenerates_the_committed_tables_exactly(table, tmp_path):
     for path in written:
         if path.suffix in (".md", ".csv"):
             assert path.read_text() == (folder / "report" / path.name).read_text(), path.name
+
+
+def test_the_summary_of_every_thesis_table_regenerates_exactly(tmp_path):
+    """``sb3-sigma report experiments/results/table* --out experiments/results/summary``."""
+    written = write_summary([RESULTS / table for table in THESIS_TABLES], tmp_path)
+    assert len(THESIS_TABLES) >= 5
+    for path in written:
+        assert path.read_text() == (RESULTS / "summary" / path.name).read_text(), path.name
+    readme = (RESULTS.parents[1] / "README.md").read_text()
+    table = [line for line in written[0].read_text().splitlines() if line.startswith("|")]
+    assert "\n".join(table) in readme  # the README shows the summary as it is
 
 
 def test_committed_results_stay_small():

@@ -278,18 +278,27 @@ def test_report_rejects_a_missing_or_foreign_folder(tmp_path, capsys):
     assert "not valid JSON" in capsys.readouterr().err
 
 
-def test_thesis_budget_is_labelled_as_such(tmp_path):
-    (tmp_path / "known.toml").write_text(EXPERIMENT)
-    plan = plan_sweep(load_experiment(tmp_path / "known.toml"), tmp_path / "sweep", seeds=1)
+def one_thesis_run(tmp_path: Path, experiment: str = EXPERIMENT) -> Path:
+    """A thesis-budget sweep of ``experiment`` with one seed whose first run ended optimal
+    after 1,000,000 iterations (the others never started)."""
+    tmp_path.mkdir(exist_ok=True)
+    (tmp_path / "experiment.toml").write_text(experiment)
+    plan = plan_sweep(load_experiment(tmp_path / "experiment.toml"), tmp_path / "sweep", seeds=1)
     assert plan.thesis_budget
     plan.out_dir.mkdir()
-    Manifest(plan, "local").save()
+    manifest = Manifest(plan, "local")
     run_dir = Path(plan.runs[0].run_dir)
     run_dir.mkdir()
     RunConfig().save(run_dir / "config.json")
     results = {"mean_reward": 5.1, "optimal": True, "equilibrium": True, "iterations": 10**6}
     (run_dir / "results.json").write_text(json.dumps(results))
-    text = write_report(plan.out_dir)[0].read_text()
+    manifest.set(plan.runs[0].name, status="finished")
+    manifest.save()
+    return plan.out_dir
+
+
+def test_thesis_budget_is_labelled_as_such(tmp_path):
+    text = write_report(one_thesis_run(tmp_path))[0].read_text()
     assert "NOT the thesis budget" not in text
     assert "| thesis settings, 1,000,000 iterations, 1 seed |" in text
 
@@ -403,3 +412,79 @@ def test_a_resumed_runs_curves_keep_what_it_logged_after_resuming_quietly(tmp_pa
     assert steps.tolist() == [1000, 2000, 3000, 4000]
     assert values.tolist() == [-1000.0, -2000.0, 3000.0, 4000.0]
     assert not caplog.records  # TensorBoard's purge warning is expected, so not shown
+
+
+ANOTHER = """
+experiment = "another"
+seeds = 1
+
+[[configuration]]
+name = "z-first-in-file"
+thesis = { mean = 2.77, std = 7.18, optimal = 44, runs = 50, source = "Table 6.1" }
+
+[[configuration]]
+name = "a-second-in-file"
+"""
+
+
+def test_a_summary_puts_the_rows_of_several_folders_in_one_table(known_sweep, tmp_path, capsys):
+    out, _ = known_sweep
+    another = one_thesis_run(tmp_path / "another", ANOTHER)
+    summary = tmp_path / "summary"
+    assert cli_main(["report", str(out), str(another), "--out", str(summary)]) == 0
+    printed = capsys.readouterr().out
+    text = (summary / "summary.md").read_text()
+    assert text in printed.replace(f"\nwrote {summary / 'summary.md'}", "")
+    rows = [line for line in text.splitlines() if line.startswith("| ") and "---" not in line]
+    # by experiment, then in the experiment file's order, groups last
+    assert [row.split(" | ")[:2] for row in rows[1:]] == [
+        ["| another", "z-first-in-file"], ["| another", "a-second-in-file"], ["| known", "a"],
+        ["| known", "b"], ["| known", "**g** (all)"],
+    ]  # fmt: skip
+    assert rows[2] == (
+        "| another | a-second-in-file | thesis budget, 1 seed | 0 / 0 - (+1 unfinished) | - | - | "
+        "- | - (-) | - | 0 / 0 / 0 | - |"
+    )
+    low, high = independent_wilson(1, 1)
+    p_z = independent_fisher(1, 1, 44, 50)
+    assert rows[1] == (
+        "| another | z-first-in-file | thesis settings, 1,000,000 iterations, 1 seed | "
+        f"1 / 1 [{low:.2f}, {high:.2f}] | 44 / 50 [0.76, 0.94] | {p_z:.3g} | {verdict(p_z)} | "
+        "5.10 (-) | 2.77 (7.18) | 1 / 0 / 0 | - |"
+    )
+    rewards_a = [o[2] for o in OUTCOMES["a"]]
+    low, high = independent_wilson(3, 5)
+    p_a = independent_fisher(3, 5, 46, 50)
+    assert rows[3] == (
+        "| known | a | quick budget: NOT the thesis budget (4,000 iterations, 5 seeds) | "
+        f"3 / 5 [{low:.2f}, {high:.2f}] | 46 / 50 [0.81, 0.97] | {p_a:.3g} | {verdict(p_a)} | "
+        f"{np.mean(rewards_a):.2f} ({np.std(rewards_a, ddof=1):.2f}) | 4.57 (2.59) | 3 / 1 / 1 | "
+        "median 3,000 (3 of 5 reached it) |"
+    )
+    assert "| 2 / 4 [" in rows[4] and "(+1 unfinished) | - | - | - |" in rows[4]
+    assert "| 5 / 9 [" in rows[5] and f"| {DIFFERS} |" in rows[5] and "| 5 / 1 / 3 |" in rows[5]
+    # the CSV holds each report's CSV rows, unchanged
+    with open(summary / "summary.csv", newline="") as handle:
+        combined = list(csv.DictReader(handle))
+    own = []
+    for folder, name in ((another, "another"), (out, "known")):
+        write_report(folder, tmp_path / f"report-{name}")
+        with open(tmp_path / f"report-{name}" / f"{name}.csv", newline="") as handle:
+            own += list(csv.DictReader(handle))
+    assert combined == own
+
+
+def test_a_summary_refuses_what_it_cannot_write_in_one_line(known_sweep, tmp_path, capsys):
+    out, _ = known_sweep
+    for args, fragment in (
+        ([str(out), str(out), "--out", str(tmp_path / "s")], "is given twice"),
+        ([str(out), str(tmp_path)], "say where with --out DIR"),
+        ([str(out), str(out / "."), "--export", str(tmp_path / "e")], "--export takes one"),
+        ([str(out), str(tmp_path / "nope"), "--out", str(tmp_path / "s")], "no sweep folder"),
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            cli_main(["report", *args])
+        assert exit_info.value.code == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and fragment in lines[0], lines
+    assert not (tmp_path / "s").exists() and not (tmp_path / "e").exists()

@@ -25,6 +25,10 @@ iterations, 8 seeds", or that it is NOT the thesis budget.
 needs into a small folder meant to be committed (``experiments/results/<table>/``): the manifest,
 the experiment file's copy and per run its ``results.json``, ``config.json`` and ``eval.csv.gz``,
 and writes the report there; ``sb3-sigma report DIR`` regenerates the same tables from it alone.
+
+``sb3-sigma report DIR DIR ... --out OUT`` (:func:`write_summary`) puts the rows of several sweep
+or export folders into one table, ``OUT/summary.md`` and ``OUT/summary.csv``: every row ours
+beside the thesis's, at the budget it states (the README's table of every committed row).
 """
 
 from __future__ import annotations
@@ -48,7 +52,7 @@ from ..core.evaluation import OPTIMAL_TOLERANCE
 from ..errors import ConfigError, ReportError
 from ..learning.config import RunConfig
 from ..learning.runs import RunFolder
-from .experiment import budget_text, budget_words
+from .experiment import budget_text, budget_words, load_experiment
 from .sweep import CURVE_FILE, MANIFEST, NOT_THESIS_NOTE
 
 #: z of a two-sided 95% interval.
@@ -879,6 +883,104 @@ def write_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> li
     return [markdown, table_csv, runs_csv, *written]
 
 
+SUMMARY = "summary"
+
+
+def summary_rows(sweeps: Sequence[Sweep]) -> list[tuple[Sweep, Row]]:
+    """Every row of ``sweeps``, by experiment, then in its experiment file's order (groups after
+    configurations), then by iterations: the rows of one table stay together whichever folders
+    hold them."""
+    entries = [(sweep, row) for sweep in sweeps for row in table_rows(sweep)]
+
+    def key(entry: tuple[Sweep, Row]) -> tuple:
+        sweep, row = entry
+        names = _file_order(sweep)
+        position = names.index(row.name) if row.name in names else len(names)
+        iterations = max((r.results.get("iterations", 0) for r in row.finished), default=0)
+        return sweep.name, row.kind != "configuration", position, iterations
+
+    return sorted(entries, key=key)
+
+
+def _file_order(sweep: Sweep) -> list[str]:
+    """The configurations of the sweep's experiment file in its order (a sweep of some of them,
+    ``--only``, lists only those in its manifest); the manifest's where the copy is unreadable."""
+    copy = sweep.path / str(sweep.manifest.get("config_copy", ""))
+    try:
+        return [configuration.name for configuration in load_experiment(copy).configurations]
+    except (ConfigError, OSError):
+        return [c["name"] for c in sweep.configurations]
+
+
+def summary_markdown(entries: Sequence[tuple[Sweep, Row]]) -> str:
+    """The table of :func:`write_summary` (nothing in it depends on where or when it is
+    written)."""
+    tables = ", ".join(dict.fromkeys(f"`{sweep.name}`" for sweep, _ in entries))
+    lines = [
+        "# Every reported row beside the thesis",
+        "",
+        f"The rows of {tables}, each at the budget it states. Optimal = the exact value of the "
+        "final greedy policy equals the optimum; final policies: optimal / sub-optimal "
+        "equilibrium / not an equilibrium (exact, from the core). Thesis: 50 runs of 1,000,000 "
+        "iterations each. Fisher p = two-sided Fisher exact test of our optimal / N against the "
+        f"thesis's; verdict {AGREES} or {DIFFERS}. First optimal = the median, over the runs "
+        "that reached it, of the first evaluation at which the greedy policy was optimal.",
+        "",
+        "| table | configuration | budget | optimal / N [95% Wilson] | thesis | Fisher p | "
+        "verdict | mean final reward (std) | thesis mean (std) | final policies | first optimal |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for sweep, row in entries:
+        c, thesis, counts = Comparison.of(row), row.thesis, row.counts()
+        ours = f"{row.n_optimal} / {c.n} {_interval_text(c.low, c.high)}"
+        if thesis:
+            theirs = (
+                f"{thesis['optimal']} / {thesis['runs']} "
+                f"{_interval_text(c.thesis_low, c.thesis_high)}"
+            )
+            thesis_mean = f"{thesis['mean']:.2f} ({thesis['std']:.2f})"
+        else:
+            theirs = thesis_mean = "-"
+        name = row.name if row.kind == "configuration" else f"**{row.name}** (all)"
+        classes = " / ".join(str(counts[kind]) for kind in CLASSES)
+        unfinished = f" (+{row.unfinished} unfinished)" if row.unfinished else ""
+        cells = [
+            sweep.name,
+            name,
+            row_budget_label(sweep.manifest, row),
+            ours + unfinished,
+            theirs,
+            _p_text(c.p_value),
+            "-" if math.isnan(c.p_value) else verdict(c.p_value),
+            f"{_fmt(c.mean)} ({_fmt(c.std)})",
+            thesis_mean,
+            classes,
+            _first_optimal_text(row),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_summary(sweep_dirs: Sequence[str | Path], out_dir: str | Path) -> list[Path]:
+    """Write the rows of several sweep or export folders as one table: ``summary.md`` and
+    ``summary.csv`` (the columns of each report's CSV) in ``out_dir``.
+
+    :return: the files written.
+    :raises ReportError: a folder that is not a sweep folder, or one given twice.
+    """
+    resolved = [Path(d).resolve() for d in sweep_dirs]
+    twice = [str(d) for d, r in zip(sweep_dirs, resolved, strict=True) if resolved.count(r) > 1]
+    if twice:
+        raise ReportError(f"{twice[0]} is given twice; give each sweep folder once")
+    entries = summary_rows([load_sweep(d) for d in sweep_dirs])
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    markdown, table_csv = out / f"{SUMMARY}.md", out / f"{SUMMARY}.csv"
+    markdown.write_text(summary_markdown(entries))
+    write_csv(table_csv, CSV_COLUMNS, [csv_rows(sweep, [row])[0] for sweep, row in entries])
+    return [markdown, table_csv]
+
+
 def export_results(sweep_dir: str | Path, export_dir: str | Path) -> list[Path]:
     """Copy what the report needs of a sweep into a small folder to commit.
 
@@ -953,8 +1055,10 @@ def dropped_runs(sweep: Sweep, export_dir: Path) -> list[str]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``sb3-sigma report`` arguments."""
     parser.add_argument(
-        "sweep_dir", metavar="SWEEP_DIR", help="the --out folder of a sweep, or an --export folder"
-    )
+        "sweep_dir", metavar="SWEEP_DIR", nargs="+",
+        help="the --out folder of a sweep, or an --export folder; several (with --out): one "
+        "summary table of all their rows, OUT/summary.md and OUT/summary.csv",
+    )  # fmt: skip
     parser.add_argument(
         "--out", default=None, metavar="DIR",
         help="where to write the report (default: SWEEP_DIR/report, with --export EXPORT/report)",
@@ -970,9 +1074,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    """``sb3-sigma report``: export (``--export``), print the table and the files written."""
-    exported = export_results(args.sweep_dir, args.export) if args.export else []
-    files = write_report(args.export or args.sweep_dir, args.out)
+    """``sb3-sigma report``: export (``--export``), print the table and the files written; of
+    several folders, their summary table (:func:`write_summary`)."""
+    if len(args.sweep_dir) > 1:
+        if args.export:
+            raise ReportError(
+                "--export takes one SWEEP_DIR; export each sweep on its own, then report the "
+                "exports together"
+            )
+        if args.out is None:
+            raise ReportError("several SWEEP_DIRs make one summary table; say where with --out DIR")
+        files = write_summary(args.sweep_dir, args.out)
+        print(files[0].read_text().rstrip())
+        print()
+        for path in files:
+            print(f"wrote {path}")
+        return 0
+    (sweep_dir,) = args.sweep_dir
+    exported = export_results(sweep_dir, args.export) if args.export else []
+    files = write_report(args.export or sweep_dir, args.out)
     print(files[0].read_text().split("\n## ")[0].rstrip())
     print()
     if exported:
