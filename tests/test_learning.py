@@ -1,13 +1,14 @@
 """Real learning: a fixed seed of sigma-delta-DQN finds the exact Dec-Tiger h=3 optimum.
 
-Three short budgets, none the thesis's: an older hand-made one (fewer iterations, a larger step
-size and rewards scaled by 0.02), the tuned ``fast`` preset, and the tuned ``fast-oh`` preset of
-the README's quick start; each runs in at most about a minute. Few seeds reach the optimum at
-these budgets, and which ones depends on float rounding: the seeds here were screened with the
-package's reproducible MKL setting (``sb3_sigma/__init__.py``), seeds 0-19 at the older budget
-(only 8 and 12 reach it; dense first layers, ``sparse_inputs="off"``) and 0-11 of each preset
-(``fast``: 4, 8 and 9 end optimal; ``fast-oh``: 0, 1, 6, 9 and 10). Before that setting, on
-another machine, the seeds that did were others (0 and 3).
+Four short budgets, none the thesis's: an older hand-made one (fewer iterations, a larger step
+size and rewards scaled by 0.02), the tuned ``fast`` and ``fast-oh`` presets, and ``fast-oh-10k``
+(``fast-oh`` at 10,000 iterations) of the README's quick start; each runs in one to two minutes.
+Few seeds reach the optimum at these budgets, and which ones depends on float rounding: the seeds
+here were screened with the package's reproducible MKL setting (``sb3_sigma/__init__.py``),
+seeds 0-19 at the older budget (only 8 and 12 reach it; dense first layers,
+``sparse_inputs="off"``), 0-11 of ``fast`` (4, 8 and 9 end optimal) and of ``fast-oh`` (0, 1, 6,
+9 and 10), and 0-7 of ``fast-oh-10k`` (0, 1, 4, 5 and 6). Before that setting, on another
+machine, the seeds that did were others (0 and 3).
 """
 
 import pytest
@@ -33,19 +34,20 @@ def test_sigma_delta_dqn_reaches_the_exact_optimum(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "preset",
+    ("preset", "seed"),
     [
-        "fast",  # its first layers of 16 units are dense
-        "fast-oh",  # the README's quick start; its inputs are narrow, its first layers dense
+        ("fast", 9),  # its first layers of 16 units are dense
+        ("fast-oh", 9),  # its inputs are narrow, its first layers dense
+        ("fast-oh-10k", 0),  # the README's quick start (seeds 0-7: 0, 1, 4, 5 and 6 end optimal)
     ],
 )
-def test_a_tuned_preset_reaches_the_exact_optimum_on_seed_9(tmp_path, preset):
-    """``train.py --preset PRESET`` on seed 9: the same numbers alone as in the batch of seeds
-    0-11 it was screened in, where it ends optimal."""
+def test_a_tuned_preset_reaches_the_exact_optimum(tmp_path, preset, seed):
+    """``train.py --preset PRESET`` on one seed: the same numbers alone as in the batch of seeds
+    it was screened in (0-11; the quick start's 0-7), where it ends optimal."""
     from sb3_sigma.learning.presets import load_preset
 
     settings = load_preset(preset).settings
-    config = RunConfig(**{**settings, "seed": 9, "progress": False, "final_eval_episodes": 100})
+    config = RunConfig(**{**settings, "seed": seed, "progress": False, "final_eval_episodes": 100})
     trainer = Trainer(config, tmp_path)
     (result,) = trainer.train()
     assert result["optimal"] and result["exact_value"] == pytest.approx(5.190812, abs=1e-6)
