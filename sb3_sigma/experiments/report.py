@@ -510,6 +510,27 @@ class Comparison:
         return cls(n, mean, std, low, high, t_low, t_high, p_value)
 
 
+#: What both tables' thesis columns, test and first-optimal column mean.
+THESIS_COLUMNS_NOTE = (
+    "Thesis: 50 runs of 1,000,000 iterations each. Fisher p = two-sided Fisher exact test of our "
+    f"optimal / N against the thesis's; verdict {AGREES} or {DIFFERS}. First optimal = the median, "
+    "over the runs that reached it, of the first evaluation at which the greedy policy was optimal."
+)
+
+
+def _row_name(row: Row) -> str:
+    """A row's name in a table: a group's in bold, marked ``(all)``."""
+    return row.name if row.kind == "configuration" else f"**{row.name}** (all)"
+
+
+def _thesis_texts(thesis: dict | None) -> tuple[str, str]:
+    """The thesis's ``optimal / runs`` and ``mean (std)`` as the tables show them (``-``
+    without thesis numbers)."""
+    if not thesis:
+        return "-", "-"
+    return f"{thesis['optimal']} / {thesis['runs']}", f"{thesis['mean']:.2f} ({thesis['std']:.2f})"
+
+
 def markdown_table(sweep: Sweep, rows: list[Row], figures: dict[str, str]) -> str:
     """The whole Markdown report (nothing in it depends on where or when it is written)."""
     manifest = sweep.manifest
@@ -523,10 +544,7 @@ def markdown_table(sweep: Sweep, rows: list[Row], figures: dict[str, str]) -> st
         f"Experiment `{sweep.name}`, budget `{manifest.get('budget')}`, engine "
         f"`{manifest.get('engine')}`. Mean final reward = mean over runs of each run's final "
         "evaluation (greedy episodes), std over runs (ddof 1); optimal = the exact value of the "
-        "final greedy policy equals the optimum. Thesis: 50 runs of 1,000,000 iterations each. "
-        "Fisher p = two-sided Fisher exact test of our optimal / N against the thesis's; verdict "
-        f"{AGREES} or {DIFFERS}. First optimal = the median, over the runs that reached it, of "
-        "the first evaluation at which the greedy policy was optimal.",
+        f"final greedy policy equals the optimum. {THESIS_COLUMNS_NOTE}",
         "",
         "| configuration | runs | optimal / N | 95% Wilson | thesis optimal / N | "
         "thesis 95% Wilson | Fisher p | verdict | mean final reward (std) | thesis mean (std) | "
@@ -534,16 +552,11 @@ def markdown_table(sweep: Sweep, rows: list[Row], figures: dict[str, str]) -> st
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row, label in zip(rows, labels, strict=True):
-        c, thesis = Comparison.of(row), row.thesis
-        if thesis:
-            thesis_optimal = f"{thesis['optimal']} / {thesis['runs']}"
-            thesis_mean = f"{thesis['mean']:.2f} ({thesis['std']:.2f})"
-        else:
-            thesis_optimal = thesis_mean = "-"
-        name = row.name if row.kind == "configuration" else f"**{row.name}** (all)"
+        c = Comparison.of(row)
+        thesis_optimal, thesis_mean = _thesis_texts(row.thesis)
         unfinished = f" (+{row.unfinished} unfinished)" if row.unfinished else ""
         cells = [
-            name,
+            _row_name(row),
             f"{c.n}{unfinished}",
             f"{row.n_optimal} / {c.n}",
             _interval_text(c.low, c.high),
@@ -890,16 +903,16 @@ def summary_rows(sweeps: Sequence[Sweep]) -> list[tuple[Sweep, Row]]:
     """Every row of ``sweeps``, by experiment, then in its experiment file's order (groups after
     configurations), then by iterations: the rows of one table stay together whichever folders
     hold them."""
-    entries = [(sweep, row) for sweep in sweeps for row in table_rows(sweep)]
-
-    def key(entry: tuple[Sweep, Row]) -> tuple:
-        sweep, row = entry
+    keyed = []
+    for sweep in sweeps:
         names = _file_order(sweep)
-        position = names.index(row.name) if row.name in names else len(names)
-        iterations = max((r.results.get("iterations", 0) for r in row.finished), default=0)
-        return sweep.name, row.kind != "configuration", position, iterations
-
-    return sorted(entries, key=key)
+        for row in table_rows(sweep):
+            position = names.index(row.name) if row.name in names else len(names)
+            iterations = max((r.results.get("iterations", 0) for r in row.finished), default=0)
+            key = (sweep.name, row.kind != "configuration", position, iterations)
+            keyed.append((key, sweep, row))
+    keyed.sort(key=lambda entry: entry[0])
+    return [(sweep, row) for _, sweep, row in keyed]
 
 
 def _file_order(sweep: Sweep) -> list[str]:
@@ -921,37 +934,29 @@ def summary_markdown(entries: Sequence[tuple[Sweep, Row]]) -> str:
         "",
         f"The rows of {tables}, each at the budget it states. Optimal = the exact value of the "
         "final greedy policy equals the optimum; final policies: optimal / sub-optimal "
-        "equilibrium / not an equilibrium (exact, from the core). Thesis: 50 runs of 1,000,000 "
-        "iterations each. Fisher p = two-sided Fisher exact test of our optimal / N against the "
-        f"thesis's; verdict {AGREES} or {DIFFERS}. First optimal = the median, over the runs "
-        "that reached it, of the first evaluation at which the greedy policy was optimal.",
+        f"equilibrium / not an equilibrium (exact, from the core). {THESIS_COLUMNS_NOTE}",
         "",
         "| table | configuration | budget | optimal / N [95% Wilson] | thesis | Fisher p | "
         "verdict | mean final reward (std) | thesis mean (std) | final policies | first optimal |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for sweep, row in entries:
-        c, thesis, counts = Comparison.of(row), row.thesis, row.counts()
+        c, counts = Comparison.of(row), row.counts()
         ours = f"{row.n_optimal} / {c.n} {_interval_text(c.low, c.high)}"
-        if thesis:
-            theirs = (
-                f"{thesis['optimal']} / {thesis['runs']} "
-                f"{_interval_text(c.thesis_low, c.thesis_high)}"
-            )
-            thesis_mean = f"{thesis['mean']:.2f} ({thesis['std']:.2f})"
-        else:
-            theirs = thesis_mean = "-"
-        name = row.name if row.kind == "configuration" else f"**{row.name}** (all)"
+        thesis_optimal, thesis_mean = _thesis_texts(row.thesis)
+        theirs = thesis_optimal
+        if row.thesis:
+            theirs += f" {_interval_text(c.thesis_low, c.thesis_high)}"
         classes = " / ".join(str(counts[kind]) for kind in CLASSES)
         unfinished = f" (+{row.unfinished} unfinished)" if row.unfinished else ""
         cells = [
             sweep.name,
-            name,
+            _row_name(row),
             row_budget_label(sweep.manifest, row),
             ours + unfinished,
             theirs,
             _p_text(c.p_value),
-            "-" if math.isnan(c.p_value) else verdict(c.p_value),
+            verdict(c.p_value),
             f"{_fmt(c.mean)} ({_fmt(c.std)})",
             thesis_mean,
             classes,
