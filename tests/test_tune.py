@@ -227,6 +227,55 @@ def test_interrupted_study_resumes_and_writes_a_preset_train_py_runs(tmp_path):
     assert len(load(out).trials) == len(study.trials)
 
 
+def test_jobs_workers_share_the_study_and_sigint_stops_a_background_tune(tmp_path):
+    """``--jobs 2`` started as a shell script's background job (SIGINT ignored): SIGINT to the
+    tune stops both workers' trials as Ctrl-C does, and a rerun finishes the study."""
+    out = tmp_path / "tune"
+    flags = [*TINY, "--trials", "4", "--jobs", "2", "--out", out]
+    process = subprocess.Popen(
+        tune_command(*flags), cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )  # fmt: skip
+    lines: queue.Queue = queue.Queue()
+    reader = threading.Thread(target=_read_lines, args=(process.stdout, lines), daemon=True)
+    reader.start()
+    seen, training, deadline = [], set(), time.time() + 120
+    try:
+        while len(training) < 2 and time.time() < deadline:  # both workers inside a trial
+            line = lines.get(timeout=max(deadline - time.time(), 0.1))
+            assert line is not None, "tune ended before it could be interrupted: " + "".join(seen)
+            seen.append(line)
+            if "iteration 100/300" in line:
+                training.add(line.split(":")[0])
+        assert training == {"trial 0", "trial 1"}, "".join(seen)
+        process.send_signal(signal.SIGINT)
+        process.wait(timeout=60)
+        reader.join(timeout=10)
+        stderr = process.stderr.read()
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert stderr.strip().splitlines() == ["interrupted; rerun the same command to resume"]
+    trials = load(out).trials
+    assert not [t.number for t in trials if t.state == TrialState.RUNNING]  # each one recorded
+    interrupted = [t for t in trials if t.user_attrs.get("interrupted") is True]
+    assert interrupted and all(t.state == TrialState.FAIL for t in interrupted)
+
+    resumed = run_tune(*flags, cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    study = load(out)
+    counted = [t for t in study.trials if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
+    assert len(counted) >= 4  # a few past --trials may finish as the workers stop
+    numbers = ", ".join(str(t.number) for t in sorted(interrupted, key=lambda t: t.number))
+    assert f"retrying interrupted trial(s) {numbers}\n" in resumed.stdout
+    params = {t.number: t.params for t in interrupted}
+    retries = [t for t in study.trials if t.user_attrs.get("retry_of") is not None]
+    assert retries and all(t.params == params[t.user_attrs["retry_of"]] for t in retries)
+    assert (out / "tuned.toml").is_file()
+
+
 def test_a_trial_below_the_median_is_pruned(tmp_path):
     out = tmp_path / "tune"
     flags = [*TINY, "--trials", "2", "--out", out, "--startup-trials", "1", "--pruner",

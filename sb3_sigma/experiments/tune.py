@@ -810,28 +810,37 @@ def _worker(setup: TuneSetup, worker: int) -> None:
 def run_workers(setup: TuneSetup) -> list[int]:
     """``--jobs`` worker processes (spawned), each optimising the same study; their exit codes.
 
-    :raises KeyboardInterrupt: Ctrl-C, once every worker has stopped.
+    SIGINT stops the tune even where it was started with SIGINT ignored (a background job of a
+    shell script): the workers are then interrupted as by Ctrl-C.
+
+    :raises KeyboardInterrupt: Ctrl-C or SIGINT to this process, or to every worker that had not
+        finished, once every worker has stopped.
     """
     context = multiprocessing.get_context("spawn")
     workers = [
         context.Process(target=_worker, args=(setup, worker), name=f"tune-worker-{worker}")
         for worker in range(setup.jobs)
     ]
-    for process in workers:
-        process.start()
     try:
-        for process in workers:
-            process.join()
+        with signal_handlers({signal.SIGINT: signal.default_int_handler}):
+            for process in workers:
+                process.start()
+            for process in workers:
+                process.join()
     except KeyboardInterrupt:
         with ignored_interrupts():
-            for process in workers:  # Ctrl-C reached the workers too; a plain kill did not
+            started = [process for process in workers if process.pid is not None]
+            for process in started:  # Ctrl-C reached the workers too; a plain SIGINT did not
                 process.join(timeout=5)
                 if process.is_alive():
                     os.kill(process.pid, signal.SIGINT)
-            for process in workers:
+            for process in started:
                 process.join()
         raise
-    return [int(process.exitcode or 0) for process in workers]
+    codes = [int(process.exitcode or 0) for process in workers]
+    if INTERRUPTED_STATUS in codes and set(codes) <= {0, INTERRUPTED_STATUS}:
+        raise KeyboardInterrupt  # the workers were interrupted, not this process
+    return codes
 
 
 def ignored_interrupts() -> contextlib.AbstractContextManager[None]:
