@@ -229,9 +229,11 @@ def test_interrupted_study_resumes_and_writes_a_preset_train_py_runs(tmp_path):
 
 def test_jobs_workers_share_the_study_and_sigint_stops_a_background_tune(tmp_path):
     """``--jobs 2`` started as a shell script's background job (SIGINT ignored): SIGINT to the
-    tune stops both workers' trials as Ctrl-C does, and a rerun finishes the study."""
+    tune stops both workers' trials as Ctrl-C does, and a rerun finishes the study. The parent
+    gives the workers 5 s to stop on their own before it passes SIGINT on, time in which tiny
+    trials finish and the next ones start: so the study is given trials enough to still run."""
     out = tmp_path / "tune"
-    flags = [*TINY, "--trials", "4", "--jobs", "2", "--out", out]
+    flags = [*TINY, "--trials", "12", "--jobs", "2", "--out", out]
     process = subprocess.Popen(
         tune_command(*flags), cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
@@ -267,7 +269,7 @@ def test_jobs_workers_share_the_study_and_sigint_stops_a_background_tune(tmp_pat
     assert resumed.returncode == 0, resumed.stderr
     study = load(out)
     counted = [t for t in study.trials if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
-    assert len(counted) >= 4  # a few past --trials may finish as the workers stop
+    assert len(counted) >= 12  # a few past --trials may finish as the workers stop
     numbers = ", ".join(str(t.number) for t in sorted(interrupted, key=lambda t: t.number))
     assert f"retrying interrupted trial(s) {numbers}\n" in resumed.stdout
     params = {t.number: t.params for t in interrupted}
