@@ -8,7 +8,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import optuna
 import pytest
@@ -143,25 +145,30 @@ def _read_lines(stream, lines: queue.Queue) -> None:
     lines.put(None)
 
 
-def test_interrupted_study_resumes_and_writes_a_preset_train_py_runs(tmp_path):
-    out = tmp_path / "tune"
-    flags = [*TINY, "--trials", "3", "--out", out]
+def interrupt_tune(
+    flags: list, cwd: Path, ready: Callable[[list[str]], bool], **popen: Any
+) -> tuple[int, str, str]:
+    """Start ``sb3-sigma tune FLAGS``, send it SIGINT once ``ready(lines so far)`` (or after 120
+    s), and wait for it to stop.
+
+    :return: its exit status, its stdout up to the SIGINT, and its stderr.
+    """
     process = subprocess.Popen(
-        tune_command(*flags), cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True,
+        tune_command(*flags), cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True, **popen,
     )  # fmt: skip
     lines: queue.Queue = queue.Queue()
     reader = threading.Thread(target=_read_lines, args=(process.stdout, lines), daemon=True)
     reader.start()
-    seen, deadline = [], time.time() + 120
+    seen: list[str] = []
+    deadline = time.time() + 120
     try:
-        while time.time() < deadline:  # trial 0 finished, trial 1 has 2 evaluations to go
+        while time.time() < deadline:
             line = lines.get(timeout=max(deadline - time.time(), 0.1))
             assert line is not None, "tune ended before it could be interrupted: " + "".join(seen)
             seen.append(line)
-            if line.startswith("trial 1: iteration 100/300"):
+            if ready(seen):
                 break
-        assert "trial 0: complete" in "".join(seen)
         process.send_signal(signal.SIGINT)
         process.wait(timeout=60)
         reader.join(timeout=10)  # it owns stdout: communicate() would close it under the thread
@@ -169,7 +176,17 @@ def test_interrupted_study_resumes_and_writes_a_preset_train_py_runs(tmp_path):
     finally:
         if process.poll() is None:
             process.kill()
-    assert process.returncode != 0
+    return process.returncode, "".join(seen), stderr
+
+
+def test_interrupted_study_resumes_and_writes_a_preset_train_py_runs(tmp_path):
+    out = tmp_path / "tune"
+    flags = [*TINY, "--trials", "3", "--out", out]
+    returncode, stdout, stderr = interrupt_tune(  # trial 1 has 2 evaluations to go
+        flags, tmp_path, lambda seen: seen[-1].startswith("trial 1: iteration 100/300")
+    )
+    assert "trial 0: complete" in stdout
+    assert returncode != 0
     assert "Traceback" not in stderr
     assert stderr.strip().splitlines() == ["interrupted; rerun the same command to resume"]
     interrupted = [t for t in load(out).trials if t.user_attrs.get("interrupted") is True]
@@ -234,30 +251,16 @@ def test_jobs_workers_share_the_study_and_sigint_stops_a_background_tune(tmp_pat
     trials finish and the next ones start: so the study is given trials enough to still run."""
     out = tmp_path / "tune"
     flags = [*TINY, "--trials", "12", "--jobs", "2", "--out", out]
-    process = subprocess.Popen(
-        tune_command(*flags), cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+
+    def training(seen: list[str]) -> set[str]:
+        return {line.split(":")[0] for line in seen if "iteration 100/300" in line}
+
+    returncode, stdout, stderr = interrupt_tune(  # once both workers are inside a trial
+        flags, tmp_path, lambda seen: len(training(seen)) == 2,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
     )  # fmt: skip
-    lines: queue.Queue = queue.Queue()
-    reader = threading.Thread(target=_read_lines, args=(process.stdout, lines), daemon=True)
-    reader.start()
-    seen, training, deadline = [], set(), time.time() + 120
-    try:
-        while len(training) < 2 and time.time() < deadline:  # both workers inside a trial
-            line = lines.get(timeout=max(deadline - time.time(), 0.1))
-            assert line is not None, "tune ended before it could be interrupted: " + "".join(seen)
-            seen.append(line)
-            if "iteration 100/300" in line:
-                training.add(line.split(":")[0])
-        assert training == {"trial 0", "trial 1"}, "".join(seen)
-        process.send_signal(signal.SIGINT)
-        process.wait(timeout=60)
-        reader.join(timeout=10)
-        stderr = process.stderr.read()
-    finally:
-        if process.poll() is None:
-            process.kill()
-    assert process.returncode == 130, stderr
+    assert training(stdout.splitlines()) == {"trial 0", "trial 1"}, stdout
+    assert returncode == 130, stderr
     assert "Traceback" not in stderr
     assert stderr.strip().splitlines() == ["interrupted; rerun the same command to resume"]
     trials = load(out).trials
