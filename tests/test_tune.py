@@ -25,6 +25,7 @@ from sb3_sigma.experiments.tune import (
     STUDY_RECORD,
     effective_settings,
     open_study,
+    pool_scores,
     prepare,
     preset_settings,
     score_trial,
@@ -119,6 +120,86 @@ def test_one_more_optimal_seed_beats_every_tie_break():
     assert with_one.value == pytest.approx(1 / K + (1 / K) / (6 * K))
     assert with_one.value > without.value
     assert without.value - without.final <= 1 / (2 * K)
+
+
+def test_several_problems_pool_their_seeds_into_one_objective():
+    # dectiger-like (optimum 5, lowest -5) and a second problem (optimum 1, lowest -1), K = 2
+    a = score_trial([(100, [ev(True, 5.0), ev(False, 0.0)])], [ev(True, 5.0), ev(False, 0.0)],
+                    200, 5.0, -5.0)  # fmt: skip
+    b = score_trial([(100, [ev(False, 0.0), ev(False, -1.0)])], [ev(False, 0.0), None],
+                    200, 1.0, -1.0)  # fmt: skip
+    one = pool_scores([a], 1)
+    assert one == a  # one problem: score_trial itself, to the bit
+    pooled = pool_scores([a, b], 2)
+    assert pooled.optimal == 1 and pooled.n_seeds == 4
+    assert pooled.final == pytest.approx(1 / 4)
+    assert pooled.stable == pytest.approx((1 / 2 + 0) / 2)  # seed 0 of a: optimal at 100 and end
+    assert pooled.speed == pytest.approx((1 - 100 / 200) / 2 / 2)
+    assert pooled.closeness == pytest.approx(((1 + 0.5) / 2 + (0.5 + 0) / 2) / 2)
+    assert pooled.value == pytest.approx(1 / 4 + (1 / 4 + 1 / 8 + 1 / 2) / 24)
+    assert pooled.first_optimal == (100, None, None, None)
+    # while the second problem trains, the first's final score stands and the third's is 0
+    partial = pool_scores([a, b], 3)
+    assert partial.n_seeds == 6 and partial.final == pytest.approx(1 / 6)
+    assert partial.first_optimal == (100, None, None, None, None, None)
+    # one more optimal seed on either problem beats the best tie-breaks of the other
+    assert pool_scores([b, a], 2).value == pytest.approx(pooled.value)
+    perfect_ties = score_trial([(1, [ev(True, 1.0)] * 2)] * 3, [ev(False, 1.0 - 1e-9)] * 2,
+                               200, 1.0, -1.0)  # fmt: skip
+    assert pool_scores([a, perfect_ties], 2).value < pool_scores([a, a], 2).value
+    with pytest.raises(ValueError, match="3 scores for 2 problems"):
+        pool_scores([a, a, a], 2)
+
+
+def test_a_study_of_several_problems_trains_each_in_turn_and_writes_one_preset(tmp_path):
+    fixture = ROOT / "tests" / "fixtures" / "minimal.dpomdp"
+    out = tmp_path / "tune"
+    flags = [*TINY, "--trials", "2", "--problem", "dectiger", "--problem", fixture,
+             "--out", out]  # fmt: skip
+    result = run_tune(*flags, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "trial 0: minimal iteration 300/300" in result.stdout
+    study = load(out)
+    assert [t.state for t in study.trials] == [TrialState.COMPLETE] * 2
+    for trial in study.trials:
+        # the steps of the second problem follow the first's: one scale for the pruner
+        assert sorted(trial.intermediate_values) == [100, 200, 300, 400, 500, 600]
+        score = trial.user_attrs["score"]
+        assert set(score["problems"]) == {"dectiger", "minimal"}
+        parts = score["problems"].values()
+        assert score["optimal"] == sum(part["optimal"] for part in parts)
+        assert score["seeds"] == 4 and all(part["seeds"] == 2 for part in parts)
+        assert score["F"] == pytest.approx(sum(part["F"] for part in parts) / 2)
+        for stem in ("dectiger", "minimal"):
+            runs = sorted(p.name for p in (out / "trials").glob(f"trial-{trial.number}-{stem}-s1*"))
+            assert runs == [f"trial-{trial.number}-{stem}-s1000",
+                            f"trial-{trial.number}-{stem}-s1001"]  # fmt: skip
+            config = json.loads((out / "trials" / runs[0] / "config.json").read_text())
+            assert Path(config["problem"]).stem == stem
+            assert (out / "trials" / runs[0] / "results.json").is_file()
+    best = max(study.trials, key=lambda t: (t.value, -t.number))
+    preset = load_preset(str(out / "tuned.toml"))
+    assert preset.found["problems"] == ["dectiger", "minimal"]
+    by = best.user_attrs["score"]["problems"]
+    assert preset.found["optimal"] == (
+        f"dectiger {by['dectiger']['optimal']}/2, minimal {by['minimal']['optimal']}/2 "
+        f"({best.user_attrs['score']['optimal']}/4)"
+    )
+    assert "problem" not in preset.settings and "on dectiger, minimal h=3" in preset.description
+    report = (out / "report.md").read_text()
+    assert "- problems dectiger, minimal, horizon 3" in report
+    assert "optima 5.19081, 12.8362" in report
+
+    reordered = run_tune(*TINY, "--trials", "3", "--problem", fixture, "--problem", "dectiger",
+                         "--out", out, cwd=tmp_path)  # fmt: skip
+    assert_one_line_error(reordered, "other settings", "problem", "use another --out")
+    twice = run_tune(*TINY, "--trials", "1", "--problem", "dectiger", "--problem", "dectiger",
+                     "--out", tmp_path / "twice", cwd=tmp_path)  # fmt: skip
+    assert_one_line_error(twice, "--problem dectiger is given twice")
+    optimum = run_tune(*TINY, "--trials", "1", "--problem", "dectiger", "--problem", fixture,
+                       "--set", "optimum=5", "--out", tmp_path / "o", cwd=tmp_path)  # fmt: skip
+    assert_one_line_error(optimum, "--set optimum", "several problems")
+    assert len(load(out).trials) == 2 and not (tmp_path / "twice").exists()
 
 
 def test_sampled_settings_are_made_valid_and_set_removes_dimensions():
@@ -247,7 +328,7 @@ def test_interrupted_study_resumes_and_writes_a_preset_train_py_runs(tmp_path):
 def test_jobs_workers_share_the_study_and_sigint_stops_a_background_tune(tmp_path):
     """``--jobs 2`` started as a shell script's background job (SIGINT ignored): SIGINT to the
     tune stops both workers' trials as Ctrl-C does, and a rerun finishes the study. The parent
-    gives the workers 5 s to stop on their own before it passes SIGINT on, time in which tiny
+    gives the workers 5 s in all to stop on their own before it passes SIGINT on, time in which tiny
     trials finish and the next ones start: so the study is given trials enough to still run."""
     out = tmp_path / "tune"
     flags = [*TINY, "--trials", "12", "--jobs", "2", "--out", out]
@@ -322,7 +403,7 @@ def test_a_problem_without_a_computable_optimum_is_tuned_with_a_given_one():
     with pytest.raises(ConfigError, match="unknown .* give it with --set optimum=V"):
         prepare(build_parser().parse_args(flags))
     setup = prepare(build_parser().parse_args([*flags, "--set", "optimum=-30.5"]))
-    assert setup.optimum == -30.5 and setup.base["optimum"] == -30.5
+    assert setup.problems[0].optimum == -30.5 and setup.base["optimum"] == -30.5
     assert "optimum" in setup.fixed
     with pytest.raises(ConfigError, match="--optimum 5 disagrees with the optimum 5.190812"):
         prepare(build_parser().parse_args([*flags[:3], *flags[7:], "--set", "optimum=5"]))

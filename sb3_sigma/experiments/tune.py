@@ -102,6 +102,9 @@ PRESET_IDENTITY = ("learner", "exploration", "statistic", "iterations")
 HEARTBEAT_SECONDS = 60
 GRACE_SECONDS = 180
 MAX_RETRY = 2
+#: How long the workers of an interrupted ``--jobs`` tune have, together, to stop on the
+#: Ctrl-C a terminal sent them too, before the parent passes its SIGINT on to those still running.
+FORWARD_SECONDS = 5.0
 #: How many trials ``report.md`` lists.
 REPORT_TRIALS = 10
 _NONE = "none"
@@ -306,6 +309,30 @@ def score_trial(
     return Score(value, round(final * K), K, final, stable, speed, closeness, first)
 
 
+def pool_scores(scores: Sequence[Score], n_problems: int) -> Score:
+    """The objective of a trial over ``n_problems`` problems, K seeds each: the P K seeds scored
+    as one trial, ``F + (S + T + C) / (6 P K)`` with F, S, T, C the means of the problems'
+    own (a problem not trained yet counts as no seed optimal, with C = 0). One more optimal
+    seed on any problem still outweighs every tie-break; for one problem it is that problem's
+    :func:`score_trial`, to the bit.
+
+    :param scores: the problems' :func:`score_trial` so far, in the study's problem order.
+    :param n_problems: P, the problems each trial trains.
+    """
+    if not scores or len(scores) > n_problems:
+        raise ValueError(f"{len(scores)} scores for {n_problems} problems")
+    P, K = n_problems, scores[0].n_seeds
+    final, stable, speed, closeness = (
+        sum(getattr(score, part) for score in scores) / P
+        for part in ("final", "stable", "speed", "closeness")
+    )
+    value = final + (stable + speed + closeness) / (6 * P * K)
+    first = tuple(i for score in scores for i in score.first_optimal)
+    first += (None,) * (K * (P - len(scores)))
+    optimal = sum(score.optimal for score in scores)
+    return Score(value, optimal, P * K, final, stable, speed, closeness, first)
+
+
 def lowest_value(problem: DecPOMDP, horizon: int) -> float:
     """The lowest value any policy can have: ``sum_{t < h} discount^t * min R``."""
     return float(sum(problem.discount**t for t in range(horizon)) * float(problem.R.min()))
@@ -315,12 +342,32 @@ def lowest_value(problem: DecPOMDP, horizon: int) -> float:
 
 
 @dataclass(frozen=True)
+class TunedProblem:
+    """One problem every trial trains.
+
+    :param name: a built-in name or a problem file's absolute path.
+    :param optimum: its optimal value at the tune's horizon, V*.
+    :param lowest: the lowest value a policy can have there, V_low (:func:`lowest_value`).
+    """
+
+    name: str
+    optimum: float
+    lowest: float
+
+    @property
+    def stem(self) -> str:
+        return Path(self.name).stem
+
+
+@dataclass(frozen=True)
 class TuneSetup:
     """Everything a tune (and each of its worker processes) needs, checked; picklable.
 
-    :param base: every run setting but the managed ones, for every trial before sampling.
+    :param base: every run setting but the managed ones, for every trial before sampling (its
+        ``problem`` is the first of ``problems``).
     :param space: the names of the searched dimensions.
     :param fixed: the settings ``--set`` gave.
+    :param problems: the problems each trial trains, in order (``--problem``, repeatable).
     """
 
     base: dict[str, Any]
@@ -339,8 +386,7 @@ class TuneSetup:
     jobs: int
     preset_name: str
     command: tuple[str, ...]
-    optimum: float
-    lowest: float
+    problems: tuple[TunedProblem, ...]
     evaluations: int = 0
 
     @property
@@ -362,12 +408,25 @@ class TuneSetup:
 
         :param by_path: the record as studies made before that kept it: by absolute path.
         """
-        problem = self.base["problem"]
-        settings = {**self.base, "problem": problem if by_path else problem_identity(problem)}
-        return json.loads(json.dumps({
+
+        def named(problem: str) -> str:
+            return problem if by_path else problem_identity(problem)
+
+        settings = {**self.base, "problem": named(self.base["problem"])}
+        record = {
             "settings": settings, "seeds": seeds_label(self.seeds),
             "iterations": self.iterations, "search_space": list(self.space),
-        }))  # fmt: skip
+        }  # fmt: skip
+        if len(self.problems) > 1:  # a one-problem study keeps the record it always had
+            record["problems"] = [named(problem.name) for problem in self.problems]
+        return json.loads(json.dumps(record))
+
+    def trial_name(self, number: int, problem: int = 0) -> str:
+        """Trial ``number``'s run name on ``problems[problem]``: ``trial-<n>``, or with several
+        problems ``trial-<n>-<problem stem>``."""
+        if len(self.problems) == 1:
+            return f"trial-{number}"
+        return f"trial-{number}-{self.problems[problem].stem}"
 
 
 def problem_identity(problem: str) -> str:
@@ -405,9 +464,10 @@ def parse_fixed(assignments: Sequence[str]) -> dict[str, Any]:
     return fixed
 
 
-def default_out(problem: str, horizon: int, learner: str, exploration: str) -> Path:
-    """``tunes/<problem stem>-h<h>-<learner>-<exploration>``."""
-    return Path("tunes") / f"{Path(problem).stem}-h{horizon}-{learner}-{exploration}"
+def default_out(problems: Sequence[str], horizon: int, learner: str, exploration: str) -> Path:
+    """``tunes/<problem stem>-h<h>-<learner>-<exploration>`` (the stems joined by ``+``)."""
+    stems = "+".join(Path(problem).stem for problem in problems)
+    return Path("tunes") / f"{stems}-h{horizon}-{learner}-{exploration}"
 
 
 def sqlite_url(path: Path) -> str:
@@ -435,26 +495,41 @@ def prepare(args: argparse.Namespace, command: Sequence[str] | None = None) -> T
         raise ConfigError(f"--seeds-per-trial must be at most {MAX_SEEDS}")
     fixed = parse_fixed(args.assignments)
     exploration = args.exploration or VALID_COMBINATIONS[args.learner][0]
-    problem_name = args.problem
-    if problem_name not in BUILT_IN and Path(problem_name).is_file():
-        problem_name = str(Path(problem_name).expanduser().resolve())
+    given = args.problem or [DEFAULTS.problem]
+    names = [
+        name if name in BUILT_IN or not Path(name).is_file()
+        else str(Path(name).expanduser().resolve())
+        for name in given
+    ]  # fmt: skip
+    stems = [Path(name).stem for name in names]
+    if len(set(stems)) < len(stems):
+        twice = next(stem for stem in stems if stems.count(stem) > 1)
+        raise ConfigError(f"--problem {twice} is given twice; give each problem once")
+    if len(names) > 1 and "optimum" in fixed:
+        raise ConfigError(
+            "--set optimum gives one problem's optimum, and this tune has several problems; "
+            "tune a problem whose optimum is unknown on its own"
+        )
     settings = {
         **{name: getattr(DEFAULTS, name) for name in SETTINGS if name not in MANAGED_KEYS},
-        "problem": problem_name, "horizon": args.horizon, "learner": args.learner,
+        "problem": names[0], "horizon": args.horizon, "learner": args.learner,
         "exploration": exploration, "statistic": args.statistic, "iterations": args.iterations,
         "eval_interval": args.iterations // args.evaluations, **fixed,
     }  # fmt: skip
-    RunConfig(**settings).validate()
-    problem = load_problem(problem_name, settings["discount"])
-    optimum = known_optimum(problem, args.horizon, settings["optimum"])
-    if optimum is None:
-        raise ConfigError(
-            f"the optimal value of {problem.name} at horizon {args.horizon} is unknown (more "
-            f"than {OPTIMUM_MAX_POLICIES} policies to enumerate) and tuning scores trials by it; "
-            "give it with --set optimum=V, or tune a smaller --horizon (sb3-sigma solve "
-            f"{args.problem} --horizon H shows an optimum)"
-        )
-    out = Path(args.out) if args.out else default_out(problem_name, args.horizon, args.learner,
+    problems = []
+    for name, shown in zip(names, given, strict=True):
+        RunConfig(**{**settings, "problem": name}).validate()
+        problem = load_problem(name, settings["discount"])
+        optimum = known_optimum(problem, args.horizon, settings["optimum"])
+        if optimum is None:
+            raise ConfigError(
+                f"the optimal value of {problem.name} at horizon {args.horizon} is unknown (more "
+                f"than {OPTIMUM_MAX_POLICIES} policies to enumerate) and tuning scores trials by "
+                "it; give it with --set optimum=V, or tune a smaller --horizon (sb3-sigma solve "
+                f"{shown} --horizon H shows an optimum)"
+            )
+        problems.append(TunedProblem(name, float(optimum), lowest_value(problem, args.horizon)))
+    out = Path(args.out) if args.out else default_out(names, args.horizon, args.learner,
                                                        exploration)  # fmt: skip
     out = out.expanduser().resolve()
     first = args.first_seed
@@ -475,8 +550,7 @@ def prepare(args: argparse.Namespace, command: Sequence[str] | None = None) -> T
         jobs=args.jobs,
         preset_name=args.preset_name,
         command=tuple(command if command is not None else ["sb3-sigma", *sys.argv[1:]]),
-        optimum=float(optimum),
-        lowest=lowest_value(problem, args.horizon),
+        problems=tuple(problems),
         evaluations=args.evaluations,
     )
 
@@ -631,15 +705,18 @@ def enqueue_interrupted(study: optuna.Study) -> list[int]:
 # --- one trial --------------------------------------------------------------------------------
 
 
-def trial_config(setup: TuneSetup, params: dict[str, Any], number: int) -> RunConfig:
-    """The validated run config of trial ``number``.
+def trial_config(
+    setup: TuneSetup, params: dict[str, Any], number: int, problem: int = 0
+) -> RunConfig:
+    """The validated run config of trial ``number`` on ``setup.problems[problem]``.
 
     :raises ConfigError: the settings cannot run (naming the trial).
     """
     settings = effective_settings(setup.base, params)
     settings.update(
-        seed=setup.seeds[0], log_dir=str(setup.trials_dir), name=f"trial-{number}",
-        progress=False, torch_threads=1,
+        problem=setup.problems[problem].name, seed=setup.seeds[0],
+        log_dir=str(setup.trials_dir), name=setup.trial_name(number, problem), progress=False,
+        torch_threads=1,
     )  # fmt: skip
     try:
         return RunConfig(**settings).validate()
@@ -723,54 +800,92 @@ class Objective:
             if trial.user_attrs.get("interrupted") is not None:  # copied into a retry
                 trial.set_user_attr("interrupted", False)
             params = sample_params(trial, self.setup.dimensions, self.setup.base)
-            config = trial_config(self.setup, params, trial.number)
-            trial.set_user_attr("config", config.to_dict())
+            configs = [
+                trial_config(self.setup, params, trial.number, p)
+                for p in range(len(self.setup.problems))
+            ]
+            trial.set_user_attr("config", configs[0].to_dict())
             self.interrupts.check()
-            return self._train(trial, config)
+            return self._train(trial, configs)
         except KeyboardInterrupt:
             trial.set_user_attr("interrupted", True)
             _say(f"trial {trial.number}: interrupted")
             raise
 
-    def _train(self, trial: optuna.Trial, config: RunConfig) -> float:
-        import optuna
-
-        from ..errors import DivergedError
-        from ..learning.trainer import Trainer
-
+    def _train(self, trial: optuna.Trial, configs: Sequence[RunConfig]) -> float:
+        """Train the trial on every problem in turn (:meth:`_train_problem`); the pooled
+        objective (:func:`pool_scores`)."""
         setup, n = self.setup, trial.number
         retry = trial.user_attrs.get("retry_of")
         _say(f"trial {n}: started" + (f" (retry of trial {retry})" if retry is not None else ""))
-        trainer = Trainer.create(config, list(setup.command), list(setup.seeds))
-        history: list[Evaluation] = []
-
-        def on_evaluation(trainer: Trainer, evaluations: list[dict | None]) -> None:
-            step = trainer.iteration
-            history.append((step, list(evaluations)))
-            score = score_trial(history, evaluations, setup.iterations, setup.optimum,
-                                setup.lowest)  # fmt: skip
-            with self.interrupts.held():
-                trial.report(score.value, step)
-                trial.set_user_attr("score", score.record(step))
-                prune = trial.should_prune()
-            _say(
-                f"trial {n}: iteration {step}/{setup.iterations}, {score.optimal}/"
-                f"{score.n_seeds} optimal, objective {score.value:.4f}"
-            )
-            if prune:
-                _say(f"trial {n}: pruned at iteration {step}")
-                raise optuna.TrialPruned(f"pruned at iteration {step}")
-
-        with contextlib.suppress(DivergedError), self.interrupts.training():
-            trainer.train(on_evaluation=on_evaluation)  # diverged seeds score as not optimal
-        end = [_final_result(run) for run in trainer.runs]
-        score = score_trial(history, end, setup.iterations, setup.optimum, setup.lowest)
-        trial.set_user_attr("score", score.record(trainer.iteration))
+        done: list[tuple[Score, int]] = []  # each problem trained: its score, its last iteration
+        for p, config in enumerate(configs):
+            done.append(self._train_problem(trial, p, config, done))
+        score = pool_scores([score for score, _ in done], len(setup.problems))
+        trial.set_user_attr("score", self._record(done))
         _say(
             f"trial {n}: complete, {score.optimal}/{score.n_seeds} optimal, objective "
             f"{score.value:.4f}"
         )
         return score.value
+
+    def _train_problem(
+        self, trial: optuna.Trial, p: int, config: RunConfig, done: list[tuple[Score, int]]
+    ) -> tuple[Score, int]:
+        """Train trial ``trial`` on problem ``p`` after the problems ``done``. After each
+        periodic evaluation it reports the pooled objective so far at ``step = p * iterations +
+        iteration`` (so that a step means the same in every trial) and may be pruned, from the
+        warm-up on.
+
+        :return: the problem's score and its last iteration.
+        """
+        import optuna
+
+        from ..errors import DivergedError
+        from ..learning.trainer import Trainer
+
+        setup, n, problem = self.setup, trial.number, self.setup.problems[p]
+        where = f"{problem.stem} " * (len(setup.problems) > 1)
+        trainer = Trainer.create(config, list(setup.command), list(setup.seeds))
+        history: list[Evaluation] = []
+
+        def on_evaluation(trainer: Trainer, evaluations: list[dict | None]) -> None:
+            iteration = trainer.iteration
+            history.append((iteration, list(evaluations)))
+            current = score_trial(history, evaluations, setup.iterations, problem.optimum,
+                                  problem.lowest)  # fmt: skip
+            so_far = [*done, (current, iteration)]
+            score = pool_scores([score for score, _ in so_far], len(setup.problems))
+            with self.interrupts.held():
+                trial.report(score.value, p * setup.iterations + iteration)
+                trial.set_user_attr("score", self._record(so_far))
+                prune = iteration >= setup.warmup_steps and trial.should_prune()
+            _say(
+                f"trial {n}: {where}iteration {iteration}/{setup.iterations}, "
+                f"{current.optimal}/{current.n_seeds} optimal, objective {score.value:.4f}"
+            )
+            if prune:
+                _say(f"trial {n}: pruned at {where}iteration {iteration}")
+                raise optuna.TrialPruned(f"pruned at {where}iteration {iteration}")
+
+        with contextlib.suppress(DivergedError), self.interrupts.training():
+            trainer.train(on_evaluation=on_evaluation)  # diverged seeds score as not optimal
+        end = [_final_result(run) for run in trainer.runs]
+        score = score_trial(history, end, setup.iterations, problem.optimum, problem.lowest)
+        return score, trainer.iteration
+
+    def _record(self, done: Sequence[tuple[Score, int]]) -> dict[str, Any]:
+        """What the trial stores of its score (user attribute ``"score"``): the pooled record
+        at the last problem's iteration, with several problems each one's record under
+        ``"problems"`` (by stem)."""
+        problems = self.setup.problems
+        record = pool_scores([score for score, _ in done], len(problems)).record(done[-1][1])
+        if len(problems) > 1:
+            record["problems"] = {
+                problem.stem: score.record(iteration)
+                for problem, (score, iteration) in zip(problems, done, strict=False)
+            }
+        return record
 
 
 def run_trials(setup: TuneSetup, worker: int = 0, study: optuna.Study | None = None) -> None:
@@ -830,8 +945,10 @@ def run_workers(setup: TuneSetup) -> list[int]:
     except KeyboardInterrupt:
         with ignored_interrupts():
             started = [process for process in workers if process.pid is not None]
+            deadline = time.monotonic() + FORWARD_SECONDS
             for process in started:  # Ctrl-C reached the workers too; a plain SIGINT did not
-                process.join(timeout=5)
+                process.join(timeout=max(deadline - time.monotonic(), 0.0))
+            for process in started:
                 if process.is_alive():
                     os.kill(process.pid, signal.SIGINT)
             for process in started:
@@ -895,7 +1012,7 @@ def write_tuned_preset(study: optuna.Study, setup: TuneSetup, best: Any) -> Path
     score = best.user_attrs.get("score", {})
     base = setup.base
     description = (
-        f"{base['learner']} ({base['exploration']}) on {Path(base['problem']).stem} "
+        f"{base['learner']} ({base['exploration']}) on {problems_text(setup)} "
         f"h={base['horizon']}, tuned for {setup.iterations} iterations by sb3-sigma tune"
     )
     found = {
@@ -905,14 +1022,37 @@ def write_tuned_preset(study: optuna.Study, setup: TuneSetup, best: Any) -> Path
         "iterations": setup.iterations,
         "date": _dt.date.today().isoformat(),
         "objective": float(best.value),
-        "optimal": f"{score.get('optimal', 0)}/{len(setup.seeds)}",
+        "optimal": optimal_text(score, setup),
         "trial": best.number,
         "storage": recorded_storage(setup.storage),
         "study": setup.study_name,
     }
+    if len(setup.problems) > 1:
+        found["problems"] = [problem.stem for problem in setup.problems]
     path = Path(setup.out) / f"{setup.preset_name}.toml"
     write_preset(path, Preset(setup.preset_name, description, preset_settings(best), found))
     return path
+
+
+def problems_text(setup: TuneSetup) -> str:
+    """The problems' stems, ``dectiger`` or ``dectiger, dectiger_skewed``."""
+    return ", ".join(problem.stem for problem in setup.problems)
+
+
+def optimal_text(score: dict, setup: TuneSetup) -> str:
+    """A trial's optimal seeds at the end: ``17/20``, or with several problems each one's and
+    the sum, ``dectiger 12/20, 2generals 0/20 (12/40)``."""
+    K = len(setup.seeds)
+    total = f"{score.get('optimal', 0)}/{K * len(setup.problems)}"
+    by_problem = score.get("problems")
+    if len(setup.problems) == 1 or not by_problem:
+        return total
+    parts = [
+        f"{problem.stem} {by_problem[problem.stem]['optimal']}/{K}"
+        if problem.stem in by_problem else f"{problem.stem} -"
+        for problem in setup.problems
+    ]  # fmt: skip
+    return f"{', '.join(parts)} ({total})"
 
 
 def _format_value(value: Any) -> str:
@@ -948,20 +1088,28 @@ def report_lines(study: optuna.Study, setup: TuneSetup, notes: Sequence[str]) ->
     if finished:
         start = min(t.datetime_start for t in finished if t.datetime_start is not None)
         span = (max(t.datetime_complete for t in finished) - start).total_seconds()
-    base, K = setup.base, len(setup.seeds)
+    base, K, P = setup.base, len(setup.seeds), len(setup.problems)
+    optima = ", ".join(f"{problem.optimum:g}" for problem in setup.problems)
     lines = [
         f"# sb3-sigma tune: {setup.study_name}",
         "",
         f"- command: `{shlex.join(setup.command)}`",
-        f"- problem {Path(base['problem']).stem}, horizon {base['horizon']}, learner "
+        f"- problem{'s' * (P > 1)} {problems_text(setup)}, horizon {base['horizon']}, learner "
         f"{base['learner']}, exploration {base['exploration']}, statistic {base['statistic']}",
-        f"- seeds {seeds_label(setup.seeds)} (K = {K}) per trial, {setup.iterations} iterations, "
-        f"an evaluation every {base['eval_interval']}; optimum {setup.optimum:g}",
+        f"- seeds {seeds_label(setup.seeds)} (K = {K}) per trial"
+        + (" on each problem in turn" if P > 1 else "")
+        + f", {setup.iterations} iterations, an evaluation every {base['eval_interval']}; "
+        f"optim{'a' if P > 1 else 'um'} {optima}",
         f"- searched: {', '.join(setup.space) or 'nothing'}"
         + (f"; fixed by --set: {', '.join(setup.fixed)}" if setup.fixed else ""),
         "- objective: F + (S + T + C) / (6K): F the fraction of seeds optimal at the end, S "
         "stable (optimal at the last 3 evaluations and the end), T speed, C closeness of the "
-        "value (see `sb3_sigma.experiments.tune.score_trial`)",
+        "value (see `sb3_sigma.experiments.tune.score_trial`)"
+        + (
+            f"; the {P} problems' seeds pooled as P K = {P * K} seeds (`pool_scores`)"
+            if P > 1
+            else ""
+        ),  # fmt: skip
         f"- trials: {counts[TrialState.COMPLETE]} complete, {counts[TrialState.PRUNED]} pruned, "
         f"{counts[TrialState.FAIL]} failed, {counts[TrialState.RUNNING]} running, "
         f"{counts[TrialState.WAITING]} waiting (--trials {setup.trials})",
@@ -986,7 +1134,7 @@ def report_lines(study: optuna.Study, setup: TuneSetup, notes: Sequence[str]) ->
         params = ", ".join(f"{k}={_format_value(v)}" for k, v in t.params.items())
         lines.append(
             f"| {t.number} | {t.state.name.lower()} | {t.value:.4f} | "
-            f"{score.get('optimal', '-')}/{K} | {_first_optimal_text(score)} | {params} |"
+            f"{optimal_text(score, setup)} | {_first_optimal_text(score)} | {params} |"
         )
     lines += ["", "## Figures", "", *notes, ""]
     return lines
@@ -1072,8 +1220,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add("--learner", choices=LEARNERS, required=True)
     add("--exploration", choices=STRATEGIES, default=None,
         help="default: sequenced for sigma-delta, individual-actions otherwise")  # fmt: skip
-    add("--problem", default=DEFAULTS.problem, metavar="PROBLEM",
-        help=f"a built-in name or a .dpomdp file (default {DEFAULTS.problem})")  # fmt: skip
+    add("--problem", action="append", default=None, metavar="PROBLEM",
+        help=f"a built-in name or a .dpomdp file (default {DEFAULTS.problem}); repeat it to "
+        "tune one preset on several problems: each trial trains its seeds on every problem in "
+        "turn, and the objective pools them")  # fmt: skip
     add("--horizon", type=positive_int, default=DEFAULTS.horizon, metavar="H",
         help=f"default {DEFAULTS.horizon}")  # fmt: skip
     add("--statistic", choices=STATISTICS, default=DEFAULTS.statistic)
@@ -1171,8 +1321,8 @@ def _finish(study: optuna.Study, setup: TuneSetup, seconds: float) -> str:
     return (
         f"{setup.study_name}: {done} of --trials {setup.trials} trials in "
         f"{duration_text(seconds)}; "
-        f"best trial {best.number}, objective {best.value:.4f}, {score.get('optimal')}/"
-        f"{len(setup.seeds)} optimal; wrote {preset} and {Path(setup.out) / REPORT_FILE}"
+        f"best trial {best.number}, objective {best.value:.4f}, {optimal_text(score, setup)} "
+        f"optimal; wrote {preset} and {Path(setup.out) / REPORT_FILE}"
     )
 
 
@@ -1181,12 +1331,14 @@ __all__ = [
     "Dimension",
     "Objective",
     "Score",
+    "TunedProblem",
     "TuneSetup",
     "add_arguments",
     "effective_settings",
     "lowest_value",
     "main",
     "open_study",
+    "pool_scores",
     "prepare",
     "sample_params",
     "score_trial",
