@@ -27,6 +27,7 @@ from sb3_sigma.experiments.tune import (
     open_study,
     pool_scores,
     prepare,
+    preset_params,
     preset_settings,
     score_trial,
     search_space,
@@ -200,6 +201,73 @@ def test_a_study_of_several_problems_trains_each_in_turn_and_writes_one_preset(t
                        "--set", "optimum=5", "--out", tmp_path / "o", cwd=tmp_path)  # fmt: skip
     assert_one_line_error(optimum, "--set optimum", "several problems")
     assert len(load(out).trials) == 2 and not (tmp_path / "twice").exists()
+
+
+def test_enqueue_turns_a_preset_into_the_params_of_a_trial_that_trains_it():
+    flags = ["tune", "--learner", "sigma-delta", "--statistic", "oh", "--trials", "1",
+             "--seeds-per-trial", "2", "--iterations", "10000", "--set",
+             "final_eval_episodes=1000", "--set", "learning_rate_final=0"]  # fmt: skip
+    setup = prepare(build_parser().parse_args([*flags, "--enqueue", "fast-oh-10k-tuned"]))
+    ((name, params),) = setup.enqueued
+    assert name == "fast-oh-10k-tuned"
+    assert params == {  # trial 20 of the study that found it
+        "learning_rate": 0.0003236092084051183, "reward_scale": 0.01, "batch_size": 32,
+        "buffer_size": 500, "learning_starts": 100, "target_update_interval": 10, "tau": 1.0,
+        "gradient_steps": 1, "epsilon": 0.05, "exploration_initial_eps": 1.0,
+        "exploration_fraction": 0.1, "loss": "mse", "optimizer": "rmsprop", "double_dqn": True,
+        "hidden_size": 64,
+    }  # fmt: skip
+    preset = load_preset("fast-oh-10k-tuned")
+    settings = effective_settings(setup.base, params)
+    assert {k: settings[k] for k in preset.settings if k != "eval_interval"} == {
+        k: v for k, v in preset.settings.items() if k != "eval_interval"
+    }  # the trial trains the preset (the study's 20 evaluations are every 500 too)
+    errors = {
+        "fast-oh-10k-tuned": (flags[:-2], "learning_rate_final=0.0 where this study's trials "
+                              "have None; give the study --set learning_rate_final=0.0"),
+        "fast": (flags, "statistic='aoh' where this study's trials have 'oh'; give the study "
+                 "--statistic aoh"),
+        "thesis": ([*flags[:-4], "--statistic", "aoh", "--set", "final_eval_episodes=10000"],
+                   "its batch_size 50 is outside the search space ((16, 32, 64)); give the "
+                   "study --set batch_size=50"),
+        "fast-oh": (flags, "learning_rate_final=None where this study's trials have 0.0; "
+                    "drop the study's --set learning_rate_final"),
+        "no-such-preset": (flags, "--enqueue 'no-such-preset' is not a preset"),
+    }  # fmt: skip
+    for preset_name, (given, message) in errors.items():
+        with pytest.raises(ConfigError) as error:
+            prepare(build_parser().parse_args([*given, "--enqueue", preset_name]))
+        assert message in str(error.value)
+    sizes = [*flags, "--set", "hidden_sizes=16,16,16", "--enqueue", "fast-oh-10k-tuned"]
+    with pytest.raises(ConfigError, match="hidden_sizes=16,16,16 to the study|64,64,64"):
+        prepare(build_parser().parse_args(sizes))
+    uneven = preset.settings | {"hidden_sizes": [64, 16, 64], "learning_rate_final": 0.0}
+    with pytest.raises(ConfigError, match=r"\[64, 16, 64\]\) is not one hidden width"):
+        preset_params(type(preset)("uneven", "", uneven), setup.base, search_space(setup.fixed))
+
+
+def test_an_enqueued_preset_is_the_first_trial_once_per_study(tmp_path):
+    preset = tmp_path / "start.toml"
+    preset.write_text(
+        'name = "start"\n[settings]\nlearner = "sigma-delta"\nhidden_sizes = [16, 16, 16]\n'
+        "learning_rate = 0.004\nbatch_size = 16\nlearning_starts = 100\n"
+        "target_update_interval = 10\neval_episodes = 10\nfinal_eval_episodes = 50\n"
+    )
+    out = tmp_path / "tune"
+    first = run_tune(*TINY, "--trials", "1", "--enqueue", preset, "--out", out, cwd=tmp_path)
+    assert first.returncode == 0, first.stderr
+    assert "enqueued preset start: the next trial trains its settings" in first.stdout
+    (trial,) = load(out).trials
+    assert trial.user_attrs["enqueued"] == "start"
+    config = trial.user_attrs["config"]
+    assert (config["learning_rate"], config["batch_size"], config["hidden_sizes"]) == (
+        0.004, 16, [16, 16, 16])  # fmt: skip
+    assert config["epsilon"] == DEFAULTS.epsilon and config["tau"] == DEFAULTS.tau
+    again = run_tune(*TINY, "--trials", "2", "--enqueue", preset, "--out", out, cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    assert "enqueued preset" not in again.stdout
+    trials = load(out).trials
+    assert len(trials) == 2 and "enqueued" not in trials[1].user_attrs
 
 
 def test_sampled_settings_are_made_valid_and_set_removes_dimensions():

@@ -212,6 +212,82 @@ def effective_settings(base: dict[str, Any], params: dict[str, Any]) -> dict[str
     return settings
 
 
+def preset_params(preset: Any, base: dict[str, Any], space: Sequence[Dimension]) -> dict[str, Any]:
+    """The parameters of a trial that trains ``preset``'s settings: what ``--enqueue`` puts
+    first in the study. The preset must agree with the study on everything the search does not
+    hold (the study's budget, ``iterations`` and the evaluations, and its problem aside), and its
+    searched values must lie in the search space.
+
+    :param preset: a :class:`~sb3_sigma.learning.presets.Preset`.
+    :param base: the study's settings before sampling.
+    :param space: the searched dimensions.
+    :raises ConfigError: naming the first setting that differs or lies outside the space.
+    """
+    settings = {name: getattr(DEFAULTS, name) for name in SETTINGS if name in base}
+    settings.update({k: v for k, v in preset.settings.items() if k in base})
+    own = f"--enqueue {preset.name}"
+    searched = {setting for d in space for setting in (d.name, *d.fixed_by)}
+    for name, value in settings.items():
+        if name in searched or name in NOT_IN_PRESET or name in ("iterations", "eval_interval"):
+            continue
+        if value != base[name]:
+            text = ",".join(map(str, value)) if isinstance(value, list) else value
+            if name in FLAG_KEYS:
+                fix = f"give the study {FLAG_KEYS[name]} {text}"
+            elif value == getattr(DEFAULTS, name):
+                fix = f"drop the study's --set {name}"
+            else:
+                fix = f"give the study --set {name}={text}"
+            raise ConfigError(
+                f"{own}: the preset has {name}={value!r} where this study's trials have "
+                f"{base[name]!r}; {fix}, or enqueue a preset of its settings"
+            )
+    params: dict[str, Any] = {}
+    for dimension in space:
+        needs = dimension.needs
+        if needs is not None and params.get(needs, settings.get(needs)) in (None, _NONE):
+            continue
+        if dimension.name == "hidden_size":
+            sizes = settings.get("hidden_sizes")
+            if sizes is None or len(set(sizes)) != 1 or len(sizes) != base["horizon"]:
+                raise ConfigError(
+                    f"{own}: its network ({'net ' + settings['net'] if sizes is None else sizes}) "
+                    f"is not one hidden width for each of the {base['horizon']} timesteps, as "
+                    "the search's hidden_size is; give the study --set hidden_sizes=... or "
+                    "--set net=..."
+                )
+            value = int(sizes[0])
+        else:
+            value = _NONE if settings[dimension.name] is None else settings[dimension.name]
+        inside = (
+            value in dimension.choices
+            if dimension.choices
+            else dimension.low <= value <= dimension.high
+        )
+        if not inside:
+            span = dimension.choices or f"{dimension.low:g} to {dimension.high:g}"
+            raise ConfigError(
+                f"{own}: its {dimension.name} {value} is outside the search space ({span}); "
+                f"give the study --set {dimension.name}={value} to fix it"
+            )
+        params[dimension.name] = value
+    return params
+
+
+def enqueue_presets(study: optuna.Study, setup: TuneSetup) -> list[str]:
+    """Enqueue each ``--enqueue`` preset once per study (user attribute ``"enqueued"``).
+
+    :return: the presets enqueued now (not those a former run enqueued).
+    """
+    known = {t.user_attrs.get("enqueued") for t in study.get_trials(deepcopy=False)}
+    added = []
+    for name, params in setup.enqueued:
+        if name not in known:
+            study.enqueue_trial(dict(params), user_attrs={"enqueued": name})
+            added.append(name)
+    return added
+
+
 # --- the objective ----------------------------------------------------------------------------
 
 #: One periodic evaluation of a trial: the iteration and every seed's evaluation (``None``: the
@@ -368,6 +444,7 @@ class TuneSetup:
     :param space: the names of the searched dimensions.
     :param fixed: the settings ``--set`` gave.
     :param problems: the problems each trial trains, in order (``--problem``, repeatable).
+    :param enqueued: ``(preset, params)`` of each ``--enqueue``, the first trials to run.
     """
 
     base: dict[str, Any]
@@ -388,6 +465,7 @@ class TuneSetup:
     command: tuple[str, ...]
     problems: tuple[TunedProblem, ...]
     evaluations: int = 0
+    enqueued: tuple[tuple[str, dict[str, Any]], ...] = ()
 
     @property
     def iterations(self) -> int:
@@ -483,6 +561,7 @@ def prepare(args: argparse.Namespace, command: Sequence[str] | None = None) -> T
     """
     from ..core.evaluation import OPTIMUM_MAX_POLICIES, known_optimum
     from ..core.problems import BUILT_IN, load_problem
+    from ..learning.presets import load_preset
 
     if args.evaluations > args.iterations:
         raise ConfigError(
@@ -532,10 +611,15 @@ def prepare(args: argparse.Namespace, command: Sequence[str] | None = None) -> T
     out = Path(args.out) if args.out else default_out(names, args.horizon, args.learner,
                                                        exploration)  # fmt: skip
     out = out.expanduser().resolve()
+    space = search_space(list(fixed))
+    enqueued = []
+    for name in dict.fromkeys(args.enqueue):
+        preset = load_preset(name, "--enqueue")
+        enqueued.append((preset.name, preset_params(preset, settings, space)))
     first = args.first_seed
     return TuneSetup(
         base=settings,
-        space=tuple(d.name for d in search_space(list(fixed))),
+        space=tuple(d.name for d in space),
         fixed=tuple(fixed),
         seeds=tuple(range(first, first + args.seeds_per_trial)),
         trials=args.trials,
@@ -552,6 +636,7 @@ def prepare(args: argparse.Namespace, command: Sequence[str] | None = None) -> T
         command=tuple(command if command is not None else ["sb3-sigma", *sys.argv[1:]]),
         problems=tuple(problems),
         evaluations=args.evaluations,
+        enqueued=tuple(enqueued),
     )
 
 
@@ -1263,6 +1348,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add("--set", dest="assignments", action="append", default=[], metavar="KEY=VALUE",
         help="fix a train.py setting for every trial and take it out of the search "
         "(repeatable)")  # fmt: skip
+    add("--enqueue", action="append", default=[], metavar="PRESET",
+        help="start the search from a preset (a name or a .toml file): its settings are the "
+        "first trial, once per study (repeatable)")  # fmt: skip
     add("--preset-name", default="tuned", metavar="NAME",
         help="the preset written as OUT/NAME.toml (default tuned)")  # fmt: skip
 
@@ -1279,6 +1367,8 @@ def run_study(study: optuna.Study, setup: TuneSetup) -> int:
     again = enqueue_interrupted(study)
     if again:
         _say(f"retrying interrupted trial(s) {', '.join(map(str, again))}")
+    for name in enqueue_presets(study, setup):
+        _say(f"enqueued preset {name}: the next trial trains its settings")
     if setup.jobs == 1:
         run_trials(setup, study=study)
         return 0

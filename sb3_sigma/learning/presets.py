@@ -59,32 +59,34 @@ def available() -> list[str]:
     return sorted(path.stem for path in PRESET_DIR.glob("*.toml"))
 
 
-def preset_path(name: str) -> Path:
+def preset_path(name: str, given_by: str = "--preset") -> Path:
     """The file of preset ``name``: a shipped preset's name, or a path to a ``.toml`` file.
 
+    :param given_by: the flag that gave it, for the error.
     :raises ConfigError: no such preset.
     """
     if name.endswith(".toml"):
         path = Path(name)
         if not path.is_file():
-            raise ConfigError(f"--preset {name}: no such file; give a preset file or a name")
+            raise ConfigError(f"{given_by} {name}: no such file; give a preset file or a name")
         return path
     path = PRESET_DIR / f"{name}.toml"
     if not path.is_file():
         raise ConfigError(
-            f"--preset {name!r} is not a preset; choose one of {', '.join(available())}, or give "
+            f"{given_by} {name!r} is not a preset; choose one of {', '.join(available())}, or give "
             "a .toml file"
         )
     return path
 
 
-def load_preset(name: str) -> Preset:
+def load_preset(name: str, given_by: str = "--preset") -> Preset:
     """Read and check a preset (:func:`preset_path`).
 
+    :param given_by: the flag that gave it, for the errors.
     :raises ConfigError: no such preset, a file that is not TOML, an unknown or managed
         setting, or a value out of range (naming the file and the key).
     """
-    path = preset_path(name)
+    path = preset_path(name, given_by)
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
