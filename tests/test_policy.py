@@ -172,3 +172,29 @@ def test_constant_policy_with_tuples():
 def test_ties_go_to_the_lowest_action():
     values = np.array([[1.0, 1.0, 0.5], [0.0, 2.0, 2.0 + 1e-15], [3.0, 2.0, 1.0]])
     np.testing.assert_array_equal(argmax_lowest(values), [0, 1, 0])
+
+
+def test_best_response_basins_script_ends_every_start_at_an_equilibrium():
+    import importlib.util
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "experiments" / "best_response_basins.py"
+    spec = importlib.util.spec_from_file_location("best_response_basins", script)
+    basins = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(basins)
+    problem, rng = dectiger(), np.random.default_rng(0)
+    for _ in range(10):
+        value, policy = basins.settle(problem, basins.random_policy(problem, 2, rng))
+        assert is_equilibrium(problem, policy)
+        assert value == pytest.approx(evaluate(problem, policy))
+        assert value <= -4.0 + 1e-9  # the optimum of Dec-Tiger at h = 2
+    result = subprocess.run(
+        [sys.executable, str(script), "dectiger", "--horizon", "2", "--starts", "30"],
+        capture_output=True, text=True, timeout=120, check=True,
+    )  # fmt: skip
+    lines = result.stdout.splitlines()
+    assert lines[0] == "dectiger h=2: 30 starts, seed 0"
+    counts = [int(line.split()[1]) for line in lines[1:]]
+    assert sum(counts) == 30 and counts == sorted(counts, reverse=True)
