@@ -67,6 +67,7 @@ if TYPE_CHECKING:
     import optuna
 
     from ..core.problem import DecPOMDP
+    from ..learning.presets import Preset
 
 PROG = "sb3-sigma tune"
 STUDY_FILE = "study.db"
@@ -212,13 +213,15 @@ def effective_settings(base: dict[str, Any], params: dict[str, Any]) -> dict[str
     return settings
 
 
-def preset_params(preset: Any, base: dict[str, Any], space: Sequence[Dimension]) -> dict[str, Any]:
+def preset_params(
+    preset: Preset, base: dict[str, Any], space: Sequence[Dimension]
+) -> dict[str, Any]:
     """The parameters of a trial that trains ``preset``'s settings: what ``--enqueue`` puts
     first in the study. The preset must agree with the study on everything the search does not
     hold (the study's budget, ``iterations`` and the evaluations, and its problem aside), and its
     searched values must lie in the search space.
 
-    :param preset: a :class:`~sb3_sigma.learning.presets.Preset`.
+    :param preset: the preset (:func:`~sb3_sigma.learning.presets.load_preset`).
     :param base: the study's settings before sampling.
     :param space: the searched dimensions.
     :raises ConfigError: naming the first setting that differs or lies outside the space.
