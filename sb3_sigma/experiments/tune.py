@@ -1220,6 +1220,8 @@ def report_lines(study: optuna.Study, setup: TuneSetup, notes: Sequence[str]) ->
     for t in ranked[:REPORT_TRIALS]:
         score = t.user_attrs.get("score", {})
         params = ", ".join(f"{k}={_format_value(v)}" for k, v in t.params.items())
+        if "enqueued" in t.user_attrs:
+            params = f"preset {t.user_attrs['enqueued']} (enqueued): {params}"
         lines.append(
             f"| {t.number} | {t.state.name.lower()} | {t.value:.4f} | "
             f"{optimal_text(score, setup)} | {_first_optimal_text(score)} | {params} |"
