@@ -910,7 +910,7 @@ class Objective:
         for p, config in enumerate(configs):
             done.append(self._train_problem(trial, p, config, done))
         score = pool_scores([score for score, _ in done], len(setup.problems))
-        trial.set_user_attr("score", self._record(done))
+        trial.set_user_attr("score", self._record(score, done))
         _say(
             f"trial {n}: complete, {score.optimal}/{score.n_seeds} optimal, objective "
             f"{score.value:.4f}"
@@ -946,7 +946,7 @@ class Objective:
             score = pool_scores([score for score, _ in so_far], len(setup.problems))
             with self.interrupts.held():
                 trial.report(score.value, p * setup.iterations + iteration)
-                trial.set_user_attr("score", self._record(so_far))
+                trial.set_user_attr("score", self._record(score, so_far))
                 prune = iteration >= setup.warmup_steps and trial.should_prune()
             _say(
                 f"trial {n}: {where}iteration {iteration}/{setup.iterations}, "
@@ -962,12 +962,12 @@ class Objective:
         score = score_trial(history, end, setup.iterations, problem.optimum, problem.lowest)
         return score, trainer.iteration
 
-    def _record(self, done: Sequence[tuple[Score, int]]) -> dict[str, Any]:
-        """What the trial stores of its score (user attribute ``"score"``): the pooled record
-        at the last problem's iteration, with several problems each one's record under
-        ``"problems"`` (by stem)."""
+    def _record(self, pooled: Score, done: Sequence[tuple[Score, int]]) -> dict[str, Any]:
+        """What the trial stores of its score (user attribute ``"score"``): the ``pooled``
+        record (:func:`pool_scores` of ``done``) at the last problem's iteration, with several
+        problems each one's record under ``"problems"`` (by stem)."""
         problems = self.setup.problems
-        record = pool_scores([score for score, _ in done], len(problems)).record(done[-1][1])
+        record = pooled.record(done[-1][1])
         if len(problems) > 1:
             record["problems"] = {
                 problem.stem: score.record(iteration)
