@@ -1,14 +1,15 @@
 """Real learning: a fixed seed of sigma-delta-DQN finds the exact Dec-Tiger h=3 optimum.
 
-Four short budgets, none the thesis's: an older hand-made one (fewer iterations, a larger step
-size and rewards scaled by 0.02), the tuned ``fast`` and ``fast-oh`` presets, and
-``fast-oh-10k-tuned`` (tuned at 10,000 iterations) of the README's quick start; each runs in one
-to three minutes.
+Three short budgets, none the thesis's: an older hand-made one (fewer iterations, a larger step
+size and rewards scaled by 0.02, dense first layers over the AOH statistic), the tuned
+``fast-oh`` preset, and ``fast-oh-3problems`` (tuned at 10,000 iterations) of the README's quick
+start; each runs in half a minute to two minutes. (``fast``, over the AOH statistic, ends optimal
+for seed 9 too, but its two minutes repeat what the first test covers.)
 Few seeds reach the optimum at these budgets, and which ones depends on float rounding: the seeds
 here were screened with the package's reproducible MKL setting (``sb3_sigma/__init__.py``),
 seeds 0-19 at the older budget (only 8 and 12 reach it; dense first layers,
 ``sparse_inputs="off"``), 0-11 of ``fast`` (4, 8 and 9 end optimal) and of ``fast-oh`` (0, 1, 6,
-9 and 10), and 0-7 of ``fast-oh-10k-tuned`` (all but 3). Before that setting, on another
+9 and 10), and 0-7 of ``fast-oh-3problems`` (all but 3). Before that setting, on another
 machine, the seeds that did were others (0 and 3).
 """
 
@@ -37,9 +38,8 @@ def test_sigma_delta_dqn_reaches_the_exact_optimum(tmp_path):
 @pytest.mark.parametrize(
     ("preset", "seed"),
     [
-        ("fast", 9),  # its first layers of 16 units are dense
         ("fast-oh", 9),  # its inputs are narrow, its first layers dense
-        ("fast-oh-10k-tuned", 0),  # the README's quick start (seeds 0-7: all but 3 end optimal)
+        ("fast-oh-3problems", 0),  # the README's quick start (seeds 0-7: all but 3 end optimal)
     ],
 )
 def test_a_tuned_preset_reaches_the_exact_optimum(tmp_path, preset, seed):

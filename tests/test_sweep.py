@@ -105,13 +105,15 @@ def test_every_thesis_experiment_plans_under_both_budgets(tmp_path, name, config
 
 def test_the_presets_experiment_plans_each_preset_unchanged(tmp_path):
     """experiments/presets.toml: every configuration ``<preset>-<problem>`` is its preset's
-    settings on its problem, valid at its horizon (the h = 4 row sets four hidden sizes and its
+    settings on its problem, valid at its horizon (the h = 4 rows set four hidden sizes and their
     own budget)."""
     from sb3_sigma.learning.presets import available, load_preset
 
     experiment = load_experiment(EXPERIMENTS / "presets.toml")
     plan = plan_sweep(experiment, tmp_path, seeds=1)
-    own = {"fast-dectiger-h4-oh": {"hidden_sizes", "iterations", "eval_interval", "statistic"}}
+    h4_budget = {"hidden_sizes", "iterations", "eval_interval"}
+    own = {"fast-dectiger-h4-oh": {*h4_budget, "statistic"},
+           "fast-oh-3problems-dectiger-h4": h4_budget}  # fmt: skip
     for c in experiment.configurations:
         name = max((p for p in available() if c.name.startswith(f"{p}-")), key=len)
         config = plan.configs[f"{c.name}-s0"].validate()
@@ -119,6 +121,8 @@ def test_the_presets_experiment_plans_each_preset_unchanged(tmp_path):
         assert {k: getattr(config, k) for k in kept} == kept, c.name
     h4 = plan.configs["fast-dectiger-h4-oh-s0"]
     assert (h4.horizon, h4.statistic, h4.hidden_sizes) == (4, "oh", [16, 16, 16, 16])
+    h4 = plan.configs["fast-oh-3problems-dectiger-h4-s0"]
+    assert (h4.horizon, h4.hidden_sizes, h4.iterations) == (4, [64, 64, 64, 64], 100_000)
 
 
 def test_forced_starts_cover_the_five_policies_of_section_9_4(tmp_path):
