@@ -152,6 +152,17 @@ def test_several_problems_pool_their_seeds_into_one_objective():
         pool_scores([a, a, a], 2)
 
 
+def test_the_default_study_folder_names_the_problems_and_the_learner(tmp_path, monkeypatch):
+    fixture = ROOT / "tests" / "fixtures" / "minimal.dpomdp"
+    monkeypatch.chdir(tmp_path)
+    args = ["tune", *TINY, "--trials", "1", "--problem", "dectiger", "--problem", str(fixture)]
+    setup = prepare(build_parser().parse_args(args))
+    folder = tmp_path.resolve() / "tunes" / "dectiger+minimal-h3-sigma-delta-sequenced"
+    assert (setup.out, setup.study_name) == (str(folder), folder.name)
+    assert [problem.stem for problem in setup.problems] == ["dectiger", "minimal"]
+    assert not (tmp_path / "tunes").exists()  # nothing is written before the study starts
+
+
 def test_a_study_of_several_problems_trains_each_in_turn_and_writes_one_preset(tmp_path):
     fixture = ROOT / "tests" / "fixtures" / "minimal.dpomdp"
     out = tmp_path / "tune"

@@ -545,10 +545,9 @@ def parse_fixed(assignments: Sequence[str]) -> dict[str, Any]:
     return fixed
 
 
-def default_out(problems: Sequence[str], horizon: int, learner: str, exploration: str) -> Path:
+def default_out(stems: Sequence[str], horizon: int, learner: str, exploration: str) -> Path:
     """``tunes/<problem stem>-h<h>-<learner>-<exploration>`` (the stems joined by ``+``)."""
-    stems = "+".join(Path(problem).stem for problem in problems)
-    return Path("tunes") / f"{stems}-h{horizon}-{learner}-{exploration}"
+    return Path("tunes") / f"{'+'.join(stems)}-h{horizon}-{learner}-{exploration}"
 
 
 def sqlite_url(path: Path) -> str:
@@ -611,7 +610,7 @@ def prepare(args: argparse.Namespace, command: Sequence[str] | None = None) -> T
                 f"{shown} --horizon H shows an optimum)"
             )
         problems.append(TunedProblem(name, float(optimum), lowest_value(problem, args.horizon)))
-    out = Path(args.out) if args.out else default_out(names, args.horizon, args.learner,
+    out = Path(args.out) if args.out else default_out(stems, args.horizon, args.learner,
                                                        exploration)  # fmt: skip
     out = out.expanduser().resolve()
     space = search_space(list(fixed))
