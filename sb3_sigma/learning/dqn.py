@@ -402,8 +402,12 @@ class NextStepDQN(DQN):
     def sync_target(self) -> None:
         """Update the target network of every seed: copy the online network (``tau = 1``, the
         thesis) or move the target a fraction ``tau`` of the way (SB3's ``polyak_update``)."""
-        if self.tau == 1.0:
-            self.q_net_target.load_state_dict(self.q_net.state_dict())
+        if self.tau == 1.0:  # copy_, as load_state_dict does, without its module walk
+            with th.no_grad():
+                for target, online in zip(
+                    self.q_net_target.parameters(), self.q_net.parameters(), strict=True
+                ):
+                    target.copy_(online)
         else:
             polyak_update(self.q_net.parameters(), self.q_net_target.parameters(), self.tau)
 
