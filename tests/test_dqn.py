@@ -41,7 +41,7 @@ def _expected_loss(trainer, i, t, double_dqn=False):
     slots = rng.integers(0, trainer.memory.size, size=trainer.config.batch_size)
     memory = trainer.memory
     x = th.from_numpy(dense_inputs(memory, trainer.layouts[i][t], slots))
-    r = th.from_numpy(memory.rewards[0, slots, t]).double()
+    r = th.from_numpy(memory.rewards[0, slots, i, t]).double()
     if t + 1 < trainer.config.horizon:
         x1 = dense_inputs(memory, trainer.layouts[i][t + 1], slots)
         successor = trainer.learners[i][t + 1]

@@ -2,14 +2,15 @@
 
 Three short budgets, none the thesis's: an older hand-made one (fewer iterations, a larger step
 size and rewards scaled by 0.02, dense first layers over the AOH statistic), the tuned
-``fast-oh`` preset, and ``fast-oh-3problems`` (tuned at 10,000 iterations) of the README's quick
-start; each runs in half a minute to over two minutes. (``fast``, over the AOH statistic, ends
-optimal for seed 9 too, but its two minutes repeat what the first test covers.)
+``fast-oh`` preset, and ``fast-oh-expected`` (tuned at 10,000 iterations, with expected rewards)
+of the README's quick start; each runs in half a minute to over two minutes. (``fast``, over the
+AOH statistic, ends optimal for seed 9 too, but its two minutes repeat what the first test
+covers.)
 Few seeds reach the optimum at these budgets, and which ones depends on float rounding: the seeds
 here were screened with the package's reproducible MKL setting (``sb3_sigma/__init__.py``),
 seeds 0-19 at the older budget (only 8 and 12 reach it; dense first layers,
 ``sparse_inputs="off"``), 0-11 of ``fast`` (4, 8 and 9 end optimal) and of ``fast-oh`` (0, 1, 6,
-9 and 10), and 0-7 of ``fast-oh-3problems`` (all but 3). Before that setting, on another
+9 and 10), and 0-7 of ``fast-oh-expected`` (all of them). Before that setting, on another
 machine, the seeds that did were others (0 and 3).
 """
 
@@ -39,7 +40,7 @@ def test_sigma_delta_dqn_reaches_the_exact_optimum(tmp_path):
     ("preset", "seed"),
     [
         ("fast-oh", 9),  # its inputs are narrow, its first layers dense
-        ("fast-oh-3problems", 0),  # the README's quick start (seeds 0-7: all but 3 end optimal)
+        ("fast-oh-expected", 0),  # the README's quick start (seeds 0-7 all end optimal)
     ],
 )
 def test_a_tuned_preset_reaches_the_exact_optimum(tmp_path, preset, seed):

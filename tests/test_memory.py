@@ -69,7 +69,8 @@ def test_episode_memory_is_a_fifo_ring_with_state_round_trip():
         ]
         rules = [np.eye(3, dtype=np.float32)[k % 3], np.zeros(18, dtype=np.float32)]
         one_seed = [[row[None] for row in rows] for rows in (sigmas, rules)]
-        memory.add(np.full((1, 2, 2), k), np.full((1, 2, 2), k % 3), np.array([[k, -k]]), *one_seed)
+        rewards = np.array([[[k, -k], [k, -k]]])
+        memory.add(np.full((1, 2, 2), k), np.full((1, 2, 2), k % 3), rewards, *one_seed)
         episodes.append(sigmas)
     assert memory.size == 3 and memory.pos == 2
     assert sorted(memory.histories[0, :, 0, 0]) == [2, 3, 4]  # the two oldest were overwritten
@@ -84,6 +85,11 @@ def test_episode_memory_is_a_fifo_ring_with_state_round_trip():
     for t, width in ((0, 2), (1, 8)):
         a, b = (context(t, m, [0, 1, 2], width) for m in (restored, memory))
         np.testing.assert_array_equal(a, b)
+    # A checkpoint written when the agents shared one reward per step ([K, capacity, h]).
+    shared = dict(memory.state_dict(), rewards=memory.rewards[:, :, 0].copy())
+    restored.rewards[...] = 0
+    restored.load_state_dict(shared)
+    np.testing.assert_array_equal(restored.rewards, memory.rewards)
     memory.clear()
     assert memory.size == 0 and all(not column.refcount for column in memory.sigmas)
 
@@ -113,7 +119,7 @@ def test_seeds_keep_their_own_episodes_and_share_stored_contexts():
             np.float32
         )
         sigma_0 = np.full((3, 2), 0.5, dtype=np.float32)  # b0: the same for every seed
-        memory.add(histories, histories % 3, rng.random((3, 2)), [sigma_0, sigma_1])
+        memory.add(histories, histories % 3, rng.random((3, 2, 2)), [sigma_0, sigma_1])
     assert memory.sigmas[0].refcount == {0: 12}  # 3 seeds x 4 slots, one stored row
     slots = np.array([[0, 1], [2, 3], [3, 0]])
     batch = memory.inputs(layout, slots)

@@ -210,6 +210,10 @@ def test_evaluate_rejects_missing_incomplete_and_mismatched_runs(finished_run, t
         (["--batch-size", "ten"], "--batch-size: expects an integer"),
         (["--learner", "dqn"], "--learner 'dqn' is not one of idqn, sigma, sigma-delta"),
         (["--optimum", "5"], "--optimum 5 disagrees with the optimum 5.190812 of dectiger"),
+        (
+            ["--expected-rewards", "--force-policy", "OL,Li,Li"],
+            "--expected-rewards cannot be used with --force-policy",
+        ),
     ],
 )
 def test_train_rejects_impossible_flags(tmp_path, flags, fragment):

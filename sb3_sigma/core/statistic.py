@@ -26,6 +26,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from .problem import DecPOMDP
+from .rewards import agent_expected_rewards
 
 #: Largest block-diagonal transition (entries) :func:`update_sigma` builds for its fast path.
 BLOCK_TRANSITION_LIMIT = 1 << 22
@@ -459,14 +460,32 @@ class BatchedSigmaTracker:
         if self.variant == "aoh":
             self.sigma = update_sigma_batch(problem, self.sigma, joint_rules)
             return self.sigma
-        rows = [
-            np.asarray(rules)[self._seeds, aohs]
-            for rules, aohs in zip(joint_rules, self.oh_aoh, strict=True)
-        ]
-        actions = _deterministic_actions(rows)
+        actions = _deterministic_actions(self._oh_rows(joint_rules))
         self.sigma = update_sigma_oh_batch(problem, self.sigma, actions)
         self.oh_aoh[:] = _extend_oh_aohs(problem, self.oh_aoh, actions)
         return self.sigma
+
+    def agent_rewards(self, joint_rules: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """Each agent's expected reward at t after each of its AOHs and actions, under sigma_t
+        and ``joint_rules`` (per agent ``[K, n_aoh_t, A]``), by
+        :func:`~sb3_sigma.core.rewards.agent_expected_rewards`: per agent float64
+        ``[K, n_aoh_t, A]`` (0 after an AOH of probability 0)."""
+        if self.variant == "aoh":
+            return agent_expected_rewards(self.problem, self.sigma, joint_rules)
+        tables = agent_expected_rewards(self.problem, self.sigma, self._oh_rows(joint_rules))
+        by_aoh = []
+        for rules, aohs, table in zip(joint_rules, self.oh_aoh, tables, strict=True):
+            full = np.zeros(np.shape(rules))
+            full[self._seeds, aohs] = table
+            by_aoh.append(full)
+        return by_aoh
+
+    def _oh_rows(self, joint_rules: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """Per agent the rule rows of the AOH each OH reached, ``[K, n_oh_t, A]``."""
+        return [
+            np.asarray(rules)[self._seeds, aohs]
+            for rules, aohs in zip(joint_rules, self.oh_aoh, strict=True)
+        ]
 
 
 def _check_variant(variant: str) -> None:

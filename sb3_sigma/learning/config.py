@@ -176,6 +176,12 @@ class RunConfig:
                                            budget=True)  # fmt: skip
     reward_scale: float = _setting(1.0, "multiply rewards before learning", "float", above=0.0,
                                    budget=True)  # fmt: skip
+    expected_rewards: bool = _setting(
+        False, "each learner stores its expected reward given its own history and action under "
+        "the episode's decision rules, computed exactly from the model and sigma_t, in place of "
+        "the sampled reward (same targets in expectation, less noise; beyond the thesis)",
+        "switch", budget=True,
+    )  # fmt: skip
     eval_interval: int = _setting(1_000, "iterations between evaluations", "int", minimum=1,
                                   budget=True)  # fmt: skip
     eval_episodes: int = _setting(100, "simulated greedy episodes per evaluation", "int",
@@ -240,6 +246,11 @@ class RunConfig:
                 "--learning-rate-final cannot be used with --force-policy (seeds leave their "
                 "forcing phases at different iterations, and a batch shares one step size): "
                 "drop one of them"
+            )
+        if self.expected_rewards and self.force_policy is not None:
+            raise ConfigError(
+                "--expected-rewards cannot be used with --force-policy (the forcing phase "
+                "learns from its own rewards): drop one of them"
             )
         if self.learning_starts < self.batch_size:
             raise ConfigError("--learning-starts must be at least --batch-size")

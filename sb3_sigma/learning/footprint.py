@@ -30,9 +30,9 @@ actions/observations of agent i, ``JA``/``JO`` joint actions/observations,
 * **history tables**: each view's one-hot table ``[n_aoh_i(t), t (A_i + O_i)]`` float32 (plus
   the int64 digits of the largest while it is built), each view's own fixed simulation policy
   (float64 rules of every agent and step) and its observation space (about 14 bytes per input).
-* **replay memory**: int64 histories and actions ``[capacity, n, h]``, float32 rewards
-  ``[capacity, h]``, and per step and context (sigma_t, and the rules of agents 0..n-2 for
-  sigma-delta) a ``ContextColumn``: two int64 slot arrays and every distinct row once, sparsely
+* **replay memory**: int64 histories and actions and float32 rewards ``[capacity, n, h]``, and
+  per step and context (sigma_t, and the rules of agents 0..n-2 for sigma-delta) a
+  ``ContextColumn``: two int64 slot arrays and every distinct row once, sparsely
   (8 bytes per non-zero plus Python objects) when at most a quarter of it can be non-zero, else in
   a dense float32 pool of 16 * 2^k rows that grows by doubling (1.5 times its final size while it
   grows). How many rows are distinct cannot be known from the sizes; the bound used is
@@ -191,15 +191,19 @@ def _sigma_update(problem, t: int, statistic: str) -> int:
 
 
 def _sigma(problem, config) -> int:
-    """The planner's sigma: every sigma_t as a float32 row, plus the largest update."""
-    if not config.uses_sigma:
+    """The planner's sigma: every sigma_t as a float32 row (for learners that see it), plus the
+    largest update, plus (``expected_rewards``) the reward tables' largest temporary, a float64
+    sigma with one agent's actions as an extra axis."""
+    if not (config.uses_sigma or config.expected_rewards):
         return 0
     h, statistic = config.horizon, config.statistic
     sizes = [sigma_size(problem, t, statistic) for t in range(h)]
+    row = F32 if config.uses_sigma else 0
+    tables = F64 * max(problem.n_actions) * sizes[-1] if config.expected_rewards else 0
     # At the last step: every row, the tracker's sigma and one agent's context copy.
-    peak = F32 * sum(sizes) + (F64 + F32) * sizes[-1]
+    peak = row * sum(sizes) + (F64 + row) * sizes[-1] + tables
     for t in range(h - 1):  # while updating t -> t+1 the rows of 0..t are kept
-        peak = max(peak, F32 * sum(sizes[: t + 1]) + _sigma_update(problem, t, statistic))
+        peak = max(peak, row * sum(sizes[: t + 1]) + _sigma_update(problem, t, statistic))
     return peak
 
 
@@ -277,7 +281,7 @@ def _column(config, size: int, rows: int, nonzero: int) -> tuple[int, int]:
 
 def _replay(problem, config) -> int:
     h, n, capacity = config.horizon, problem.n_agents, config.buffer_size
-    total = 2 * I64 * capacity * n * h + F32 * capacity * h
+    total = (2 * I64 + F32) * capacity * n * h
     deterministic = config.exploration in _DETERMINISTIC
     columns = []
     if config.uses_sigma:

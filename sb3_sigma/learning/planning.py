@@ -34,12 +34,17 @@ class Plan:
         ``[K, size]`` (``None`` unless sigma-delta-DQN).
     :param diverged: per seed, which network first gave a non-finite Q-value (``""``: none);
         only a plan made with ``strict=False`` can have any.
+    :param agent_rewards: ``agent_rewards[t][i]``, agent i's expected reward at t after each of
+        its AOHs and actions under the plan, ``[K, n_aoh, A^i]``
+        (:meth:`~sb3_sigma.core.statistic.BatchedSigmaTracker.agent_rewards`; ``None`` unless
+        asked for).
     """
 
     rules: list[list[np.ndarray]]
     sigmas: list[np.ndarray] | None
     rule_rows: list[np.ndarray] | None
     diverged: np.ndarray
+    agent_rewards: list[list[np.ndarray]] | None = None
 
     def seed_rules(self, k: int) -> list[list[np.ndarray]]:
         """Seed k's joint policy, ``rules[t][i]`` of ``[n_aoh, A^i]``."""
@@ -53,6 +58,7 @@ def plan_episode(
     exploration: Exploration | None,
     rngs: Sequence[np.random.Generator] | None,
     strict: bool = True,
+    agent_rewards: bool = False,
 ) -> Plan:
     """Reconstruct every step's joint rule of every seed from the networks and roll sigma
     forward.
@@ -66,6 +72,8 @@ def plan_episode(
     :param rngs: one generator per seed (``None`` for the greedy plan).
     :param strict: a non-finite Q-value raises; otherwise the plan goes on and
         :attr:`Plan.diverged` names each seed's first non-finite network.
+    :param agent_rewards: also give :attr:`Plan.agent_rewards` (sigma is then rolled forward
+        even for learners that do not see it).
     :raises DivergedError: (``strict``) a network gives a non-finite Q-value.
     """
     n, horizon = len(layouts), len(layouts[0])
@@ -78,8 +86,10 @@ def plan_episode(
         epsilons = exploration.seed_epsilons(n_seeds)
         draws = zip(rngs, epsilons, strict=True)
         explore = np.stack([exploration.draw(horizon, n, rng, eps) for rng, eps in draws])
-    tracker = BatchedSigmaTracker(problem, n_seeds, first.statistic) if sees_sigma else None
+    tracks = sees_sigma or agent_rewards
+    tracker = BatchedSigmaTracker(problem, n_seeds, first.statistic) if tracks else None
     rules, sigmas, rule_rows = [], [] if sees_sigma else None, [] if sees_rules else None
+    rewards = [] if agent_rewards else None
     empty = np.zeros((n_seeds, 0), dtype=np.float32)
     for t in range(horizon):
         sigma_rows = tracker.sigma.reshape(n_seeds, -1).astype(np.float32) if sees_sigma else None
@@ -114,13 +124,15 @@ def plan_episode(
             if sees_rules and i < n - 1:
                 earlier.append(rule.reshape(n_seeds, -1).astype(np.float32))
         rules.append(joint)
+        if agent_rewards:
+            rewards.append(tracker.agent_rewards(joint))
         if sees_sigma:
             sigmas.append(sigma_rows)
-            if t + 1 < horizon:
-                tracker.step(joint)
+        if tracks and t + 1 < horizon:
+            tracker.step(joint)
         if sees_rules:
             rule_rows.append(np.concatenate([empty, *earlier], axis=1))
-    return Plan(rules, sigmas, rule_rows, diverged)
+    return Plan(rules, sigmas, rule_rows, diverged, rewards)
 
 
 def greedy_policies(

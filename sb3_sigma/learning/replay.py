@@ -265,7 +265,7 @@ class EpisodeMemory:
         shape = (n_seeds, capacity, n_agents, horizon)
         self.histories = np.zeros(shape, dtype=np.int64)
         self.actions = np.zeros(shape, dtype=np.int64)
-        self.rewards = np.zeros((n_seeds, capacity, horizon), dtype=np.float32)
+        self.rewards = np.zeros(shape, dtype=np.float32)
         self.sigmas = self._columns(sigma_sizes)
         self.rules = self._columns(rule_sizes)
         self.pos = 0
@@ -294,7 +294,7 @@ class EpisodeMemory:
 
         :param histories: AOH index of each agent at each step, ``[K, n_agents, horizon]``.
         :param actions: action of each agent at each step, ``[K, n_agents, horizon]``.
-        :param rewards: reward of each step, ``[K, horizon]``.
+        :param rewards: each agent's reward of each step, ``[K, n_agents, horizon]``.
         :param sigmas: per step, the flattened sigma_t of every seed, ``[K, size]`` (when the
             memory stores sigma).
         :param rules: per step, the flattened rules of agents 0..n-2 of every seed, ``[K, size]``
@@ -442,7 +442,10 @@ class EpisodeMemory:
             self.starts[...], self.sizes[...] = 0, int(state["size"])
         self.histories[...] = state["histories"]
         self.actions[...] = state["actions"]
-        self.rewards[...] = state["rewards"]
+        rewards = state["rewards"]
+        if rewards.ndim == 3:  # a checkpoint written when every agent stored the one reward
+            rewards = rewards[:, :, None, :]
+        self.rewards[...] = rewards
         for name in ("sigmas", "rules"):
             for column, saved in zip(getattr(self, name) or (), state.get(name, ()), strict=True):
                 column.load_state_dict(saved)
@@ -559,7 +562,7 @@ class LearnerReplayBuffer(BaseBuffer):
             actions=self.to_torch(_flat(memory.actions)[ring, i, t].reshape(shape)),
             next_observations=next_obs,
             dones=self.to_torch(dones),
-            rewards=self.to_torch(_flat(memory.rewards)[ring, t].reshape(shape)),
+            rewards=self.to_torch(_flat(memory.rewards)[ring, i, t].reshape(shape)),
             discounts=None,
         )
 

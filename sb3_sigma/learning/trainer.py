@@ -258,8 +258,9 @@ class Trainer:
         epsilons = [self.config.epsilon_at(iteration) for iteration in since]
         self.exploration.epsilon = epsilons[0] if len(set(since)) == 1 else np.array(epsilons)
         plan = plan_episode(
-            self.problem, self.layouts, self.learners, self.exploration, self.rngs, strict=False
-        )
+            self.problem, self.layouts, self.learners, self.exploration, self.rngs, strict=False,
+            agent_rewards=self.config.expected_rewards,
+        )  # fmt: skip
         if any(plan.diverged):
             self._diverge(plan.diverged, at)
         histories, actions, rewards = self._simulate(plan)
@@ -288,13 +289,15 @@ class Trainer:
     def _simulate(self, plan: Plan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One episode of every seed by its planned rules, stepped by
         :func:`~sb3_sigma.core.simulate.transition`: the AOH indices and actions ``[K, n, h]``
-        and the (scaled, or forced) rewards ``[K, h]``."""
+        and each agent's (scaled) reward ``[K, n, h]``: the sampled (or forced) reward, the same
+        for every agent, or with ``expected_rewards`` each agent's expected reward after its AOH
+        and action (:attr:`~sb3_sigma.learning.planning.Plan.agent_rewards`)."""
         problem, h, n, K = self.problem, self.config.horizon, self.problem.n_agents, self.n_seeds
         state = sample_rows_batch(np.broadcast_to(problem.b0, (K, problem.n_states)), self.env_rngs)
         current = np.zeros((K, n), dtype=np.int64)
         histories = np.zeros((K, n, h), dtype=np.int64)
         actions = np.zeros((K, n, h), dtype=np.int64)
-        rewards = np.zeros((K, h), dtype=np.float32)
+        rewards = np.zeros((K, n, h), dtype=np.float32)
         seeds = np.arange(K)
         for t in range(h):
             histories[:, :, t] = current
@@ -308,7 +311,12 @@ class Trainer:
             if self.forced is not None:
                 forced_reward = np.where(joint_action == self.forced[t], 0.0, -10.0)
                 reward = np.where(self.forcing, forced_reward, reward)
-            rewards[:, t] = reward * self.config.reward_scale
+            if plan.agent_rewards is None:
+                rewards[:, :, t] = (reward * self.config.reward_scale)[:, None]
+            else:
+                for i, table in enumerate(plan.agent_rewards[t]):
+                    expected = table[seeds, histories[:, i, t], actions[:, i, t]]
+                    rewards[:, i, t] = expected * self.config.reward_scale
             observations = np.unravel_index(joint_observation, problem.n_observations)
             for i in range(n):
                 A, O = problem.n_actions[i], problem.n_observations[i]
