@@ -38,8 +38,8 @@ def agent_expected_rewards(
     counts = tuple(rows.shape[1] for rows in joint_rows)
     joint = sigma.reshape(K, S, *counts)
     reward = problem.R.reshape(S, *problem.n_actions)
-    histories = [c for c in string.ascii_letters if c not in "ks"][:n]
-    actions = [c for c in string.ascii_letters if c not in "ks"][n : 2 * n]
+    letters = [c for c in string.ascii_letters if c not in "ks"]  # "k": seeds, "s": states
+    histories, actions = letters[:n], letters[n : 2 * n]
     sigma_axes, reward_axes = "ks" + "".join(histories), "s" + "".join(actions)
     tables = []
     for i in range(n):
