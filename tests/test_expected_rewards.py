@@ -1,7 +1,5 @@
 """Each agent's expected reward given its own history and action (``--expected-rewards``)."""
 
-import itertools
-
 import numpy as np
 import pytest
 from random_models import random_policy, random_problem
@@ -108,7 +106,7 @@ def test_plans_give_rewards_only_when_asked(tmp_path):
         [(1, 1, 3), (1, 1, 3)],
         [(1, 6, 3), (1, 6, 3)],
     ]
-    assert list(itertools.chain(*plan.agent_rewards))[0][0, 0, 0] == pytest.approx(
+    assert plan.agent_rewards[0][0][0, 0, 0] == pytest.approx(
         np.einsum("s,b,sb->", trainer.problem.b0, plan.rules[0][1][0, 0],
                   trainer.problem.R.reshape(2, 3, 3)[:, 0])
     )  # fmt: skip
