@@ -13,7 +13,6 @@ very numbers.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from string import ascii_letters
@@ -22,6 +21,7 @@ import numpy as np
 
 from .histories import aoh_to_oh, n_aoh, oh_policy_aohs
 from .problem import DecPOMDP
+from .rewards import weighted_rewards
 from .statistic import initial_sigma, update_sigma, update_sigma_batch
 
 #: Actions whose values are within this of the best count as tied; the lowest index wins.
@@ -80,7 +80,7 @@ def expected_reward_batch(
             f"rules of shapes {[rules.shape for rules in joint_rules]} for sigmas of shape "
             f"{sigmas.shape}: every rule needs one row block per seed"
         )
-    return _reward_seeds(problem, sigmas, joint_rules)
+    return weighted_rewards(problem, sigmas, joint_rules)
 
 
 def evaluate(problem: DecPOMDP, joint_policy: JointPolicy) -> float:
@@ -319,7 +319,7 @@ def _immediate_reward_of_own_actions(
     """``r_t(theta^i, a^i)``, float64 ``[n_aoh_t^i, A^i]`` (``[K, n_aoh_t^i, A^i]`` when
     ``batched``; see :func:`best_response`)."""
     if batched:
-        return _reward_seeds(problem, weight, joint_rule, agent)
+        return weighted_rewards(problem, weight, joint_rule, agent)
     n = problem.n_agents
     s, histories, actions = _subscripts(n)
     operands = [weight.reshape((problem.n_states,) + _counts(joint_rule))]
@@ -332,40 +332,6 @@ def _immediate_reward_of_own_actions(
     terms.append(s + "".join(actions))
     output = histories[agent] + actions[agent]
     return np.einsum(",".join(terms) + "->" + output, *operands, optimize="greedy")
-
-
-def _reward_seeds(
-    problem: DecPOMDP, weights: np.ndarray, joint_rules: JointRule, agent: int | None = None
-) -> np.ndarray:
-    """The sums of :func:`expected_reward` (``agent=None``; float64 ``[K]``) and of
-    :func:`_immediate_reward_of_own_actions` (``[K, n_aoh_t^agent, A^agent]``) for K seeds.
-
-    Matmuls batched over the seeds (numpy's einsum contracts operands that share a seed index in
-    its own loops, not in BLAS): each agent's history axis but ``agent``'s is contracted with its
-    rule in turn,
-    ``w[k, p, a, q] = sum_h delta_k^j(a | h) w[k, p, h, q]``, then the state and the actions with
-    ``R``.
-
-    :param weights: ``[K, S, n_joint_aoh_t]``, sigma_t (or :func:`best_response`'s ``W_t``).
-    :param joint_rules: per agent ``[K, n_aoh_t^i, A^i]``.
-    """
-    K, S = weights.shape[0], problem.n_states
-    sizes = [rules.shape[1] for rules in joint_rules]  # an agent's histories, then its actions
-    w = weights
-    for j, rules in enumerate(joint_rules):
-        if j != agent:
-            before, after = S * math.prod(sizes[:j]), math.prod(sizes[j + 1 :])
-            w = np.matmul(rules.transpose(0, 2, 1)[:, None], w.reshape(K, before, sizes[j], after))
-            sizes[j] = rules.shape[2]
-    # w[k, s, x_0, ..., x_{n-1}]: x_j is a_j, but theta^agent for ``agent``
-    if agent is None:
-        return w.reshape(K, -1) @ problem.R.reshape(-1)
-    A = problem.n_actions[agent]
-    before, after = S * math.prod(sizes[:agent]), math.prod(sizes[agent + 1 :])
-    # out[k, h, a] = sum_{p, q} w[k, p, h, q] R[p, a, q], with p = (s, a_<agent), q = a_>agent
-    w = w.reshape(K, before, sizes[agent], after).transpose(0, 2, 1, 3)
-    rewards = problem.R.reshape(before, A, after).transpose(0, 2, 1).reshape(before * after, A)
-    return w.reshape(K, sizes[agent], before * after) @ rewards
 
 
 def _lone_policy(joint_policies: JointPolicy) -> list[list[np.ndarray]] | None:
