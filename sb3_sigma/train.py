@@ -61,7 +61,7 @@ def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
             if any(a == "--seed" or a.startswith("--seed=") for a in argv):
                 raise ConfigError("--seed and --seeds cannot go together; give one of them")
             seeds = run_config.parse_seeds(args.seeds)
-        n_seeds = 1 if seeds is None else len(seeds)
+        n_seeds = (1 if seeds is None else len(seeds)) * config.restarts
         problem = load_problem(config.problem, config.discount)
         check_run_size(problem, config, n_seeds=n_seeds)
     from .learning.trainer import Trainer  # here, so that --help and flag errors stay light
@@ -78,17 +78,18 @@ def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
     else:
         trainer = Trainer.create(config, [*prog.split(), *argv], seeds)
     results = trainer.train()
-    if trainer.n_seeds == 1:
+    if len(trainer.seed_runs) == 1:
         (result,) = results
         print(json.dumps(result, indent=2))
-    for run, result in zip(trainer.runs, results, strict=True):
+    for run, result in zip(trainer.seed_runs, results, strict=True):
         print(
             f"{run.path}: final mean reward {result['mean_reward']:.3f} over "
             f"{result['final_episodes']} episodes, exact value {result['exact_value']:.4f}, "
             f"optimal {'unknown' if result['optimal'] is None else result['optimal']}, "
             f"equilibrium {result['equilibrium']}; {best_words(result.get('best'))}"
+            + restart_words(result.get("restarts"))
         )
-    if trainer.n_seeds > 1:
+    if len(trainer.seed_runs) > 1:
         print(batch_summary(trainer.folder.path, results))
     return 0
 
@@ -102,6 +103,18 @@ def best_words(best: dict | None) -> str:
     return (
         f"best models (best_models/): exact value {best['exact_value']:.4f} at iteration "
         f"{best['iteration']}{optimal}"
+    )
+
+
+def restart_words(record: dict | None) -> str:
+    """What a run's printed line says of its restarts (``results.json``'s ``"restarts"``)."""
+    if record is None:
+        return ""
+    chosen, values = record["chosen"], record["exact_values"]
+    optimal = sum(bool(flag) for flag in record["optimal"])
+    return (
+        f"; restart {chosen} of {len(values)} (seed {record['seeds'][chosen]}; {optimal} of "
+        f"{len(values)} restarts optimal)"
     )
 
 

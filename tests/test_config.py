@@ -89,7 +89,7 @@ def test_budget_and_managed_settings_come_from_the_schema():
         "target_update_interval", "epsilon", "gamma", "loss", "max_grad_norm", "reward_scale",
         "eval_interval", "eval_episodes", "final_eval_episodes", "exploration_initial_eps",
         "exploration_fraction", "optimizer", "rmsprop_alpha", "weight_init", "gradient_steps",
-        "tau", "double_dqn", "learning_rate_final", "expected_rewards",
+        "tau", "double_dqn", "learning_rate_final", "expected_rewards", "restarts",
     }  # fmt: skip
     assert set(MANAGED_KEYS) == {"seed", "log_dir", "name", "torch_threads", "progress"}
     assert all(setting.help for setting in SETTINGS.values())

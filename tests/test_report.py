@@ -31,6 +31,7 @@ from sb3_sigma.experiments.report import (
 )
 from sb3_sigma.experiments.sweep import Manifest, plan_sweep
 from sb3_sigma.learning.config import RunConfig
+from sb3_sigma.learning.presets import load_preset
 
 Z = 1.959963984540054
 EXPERIMENT = """
@@ -353,12 +354,18 @@ def test_budget_labels_cannot_be_misread():
     assert label(quick, 4, iterations=8000, learning_rate=0.01, reward_scale=0.1) == (
         "quick budget: NOT the thesis budget (8,000 iterations, 4 seeds)"
     )
-    # a preset's own settings are named as the preset's, not as a changed thesis budget
-    assert label(shortened, 50, "fast", iterations=6000, learning_rate=0.005) == (
+    assert label(quick, 4, iterations=8000, restarts=16) == (
+        "quick budget: NOT the thesis budget (8,000 iterations, best of 16 restarts, 4 seeds)"
+    )
+    # a preset's own settings are named as the preset's, not as a changed thesis budget, with
+    # the budget settings the runs change (but the iterations, said anyway)
+    fast = load_preset("fast").settings
+    assert label(shortened, 50, "fast", **fast) == (
         "preset fast: NOT the thesis budget (6,000 iterations, 50 seeds)"
     )
-    assert label(quick, 5, "fast", iterations=8000, learning_rate=0.01) == (
-        "preset fast, quick budget: NOT the thesis budget (8,000 iterations, 5 seeds)"
+    assert label(quick, 5, "fast", **{**fast, "iterations": 8000, "expected_rewards": True}) == (
+        "preset fast, quick budget with expected_rewards=True: NOT the thesis budget (8,000 "
+        "iterations, 5 seeds)"
     )
     assert label(thesis, 50, "thesis") == "thesis settings, 1,000,000 iterations, 50 seeds"
 

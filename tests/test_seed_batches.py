@@ -102,7 +102,8 @@ def test_seeds_are_parsed_and_named():
     assert parse_seeds("0-4,10") == [0, 1, 2, 3, 4, 10]
     assert parse_seeds("7") == [7]
     for bad, fragment in (("3,3", "twice"), ("4-2", "not a list"), ("a", "not a list"),
-                          ("0-2000", "more than")):  # fmt: skip
+                          ("0-2000", "more than"),
+                          ("3999999-4000001", "go up to 4,000,000")):  # fmt: skip
         with pytest.raises(ConfigError, match=fragment):
             parse_seeds(bad)
     assert seeds_label(range(5)) == "0-4" and seeds_label([0, 3, 7]) == "0_3_7"

@@ -544,6 +544,9 @@ def test_seeds_are_grouped_into_even_batches_and_forced_runs_with_adam_alone(tmp
     assert all(b.arguments == b.runs[0].arguments and "--seed" in b.arguments for b in batches)
     with pytest.raises(ConfigError, match="--seeds-per-process must be from 1 to 1000"):
         plan_sweep(forced.experiment, tmp_path, seeds_per_process=0)
+    # --restarts 40: a process holds at most 1000 trainings, 25 seeds (60 as 3 even batches)
+    restarts = plan_sweep(plan.experiment, tmp_path, "quick", seeds=60, overrides={"restarts": 40})
+    assert [len(b.runs) for b in plan_batches(restarts)] == [20] * 6
 
 
 @pytest.fixture(scope="module")

@@ -38,6 +38,7 @@ else:  # pragma: no cover - Python 3.10
 from ..core.problems import BUILT_IN
 from ..errors import ConfigError
 from ..learning.config import (
+    BUDGET_KEYS,
     DEFAULTS,
     MANAGED_KEYS,
     RunConfig,
@@ -412,6 +413,19 @@ def budget_text(budget: str, thesis_budget: bool, presets: Sequence[str | None] 
     return f"{budget} budget: NOT the thesis budget"
 
 
+def _changed_of_preset(preset: str, configs: Sequence[RunConfig]) -> str:
+    """The budget settings (but the iterations and restarts, which the label names anyway) in
+    which every run differs from ``preset``, as ``key=value``, comma-separated."""
+    try:
+        base = dataclasses.replace(DEFAULTS, **load_preset(preset).settings)
+    except ConfigError:  # a preset file since removed: name no changes rather than fail
+        return ""
+    keys = [key for key in BUDGET_KEYS if key not in ("iterations", "restarts")]
+    changed = [key for key in keys if all(getattr(c, key) != getattr(base, key) for c in configs)]
+    values = {key: {str(getattr(c, key)) for c in configs} for key in changed}
+    return ", ".join(f"{key}={'/'.join(sorted(values[key]))}" for key in changed)
+
+
 def budget_words(
     budget: str,
     configs: Sequence[RunConfig],
@@ -437,7 +451,17 @@ def budget_words(
         for config in configs
     )
     if not thesis_settings:
-        return f"{budget_text(budget, False, presets)} ({iterations} iterations{seeds})"
+        restarts = sorted({c.restarts for c in configs} - {1})
+        if restarts:  # train.py --restarts: each seed is the best of M trainings
+            iterations += f" iterations, best of {'/'.join(map(str, restarts))} restarts"
+        else:
+            iterations += " iterations"
+        source = budget_text(budget, False, presets)
+        names = set(presets)
+        if presets and all(presets) and len(names) == 1:  # what the runs change of the preset
+            changed = _changed_of_preset(str(names.pop()), configs)
+            source = source.replace(":", f" with {changed}:", 1) if changed else source
+        return f"{source} ({iterations}{seeds})"
     if (low, high) != (DEFAULTS.iterations, DEFAULTS.iterations):
         iterations = f"{iterations} of the thesis's {DEFAULTS.iterations:,}"
     return f"thesis settings, {iterations} iterations{seeds}"

@@ -173,9 +173,13 @@ class SweepPlan:
 
     def process_size(self, configuration: str) -> int:
         """The most seeds of ``configuration`` one process trains (one for a forced start that
-        trains alone, ``RunConfig.trains_alone``)."""
+        trains alone, ``RunConfig.trains_alone``; with ``--restarts M`` at most
+        ``MAX_SEEDS // M``, the trainings one process may hold)."""
         spec = next(s for s in self.runs if s.configuration == configuration)
-        return 1 if self.configs[spec.name].trains_alone else self.seeds_per_process
+        config = self.configs[spec.name]
+        if config.trains_alone:
+            return 1
+        return min(self.seeds_per_process, MAX_SEEDS // config.restarts)
 
 
 def plan_sweep(

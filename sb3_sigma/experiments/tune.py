@@ -542,6 +542,11 @@ def parse_fixed(assignments: Sequence[str]) -> dict[str, Any]:
         if name in MANAGED_KEYS:
             raise ConfigError(f"--set {key}: tune sets {flag(name)} itself for every trial")
         fixed[name] = coerce(name, value.strip())
+        if name == "restarts" and fixed[name] != 1:
+            raise ConfigError(
+                f"--set {key}: a trial trains each seed once (its objective counts seeds); tune "
+                "without it and train the preset with --restarts"
+            )
     return fixed
 
 

@@ -50,6 +50,12 @@ VALID_COMBINATIONS = {
 #: timesteps keep 100 (our choice: the thesis only trains h = 3).
 LARGE_HIDDEN = (0, 10, 100)
 
+#: The largest seed: the learners' seeds derive from it (``s * 1000 + ...``, SB3 seeds numpy's
+#: legacy generator, which takes seeds below 2**32).
+LARGEST_SEED = 4_000_000
+#: The most restarts of a seed (``--restarts``, :mod:`sb3_sigma.learning.restarts`).
+MAX_RESTARTS = 40
+
 
 @dataclass(frozen=True)
 class Setting:
@@ -120,7 +126,7 @@ class RunConfig:
     iterations: int = _setting(1_000_000, "training iterations (episodes)", "int", minimum=1,
                                budget=True)  # fmt: skip
     seed: int = _setting(0, "seed of everything random in the run", "int", minimum=0,
-                         managed=True)  # fmt: skip
+                         maximum=LARGEST_SEED, managed=True)  # fmt: skip
     learning_rate: float = _setting(1e-3, "RMSprop step size", "float", above=0.0, budget=True)
     learning_rate_final: float | None = _setting(
         None, "step size at the end of the run, reached linearly from --learning-rate over "
@@ -181,6 +187,11 @@ class RunConfig:
         "the episode's decision rules, computed exactly from the model and sigma_t, in place of "
         "the sampled reward (same targets in expectation, less noise; beyond the thesis)",
         "switch", budget=True,
+    )  # fmt: skip
+    restarts: int = _setting(
+        1, "train each seed this many times, from other initial networks and draws, and keep the "
+        "restart whose final greedy policy has the highest exact value (M times the cost; beyond "
+        "the thesis)", "int", minimum=1, maximum=MAX_RESTARTS, budget=True,
     )  # fmt: skip
     eval_interval: int = _setting(1_000, "iterations between evaluations", "int", minimum=1,
                                   budget=True)  # fmt: skip
@@ -560,6 +571,8 @@ def parse_seeds(text: str) -> list[int]:
                 "0,3,7, or both (0-4,10)"
             )
         seeds += range(int(first), int(last or first) + 1)
+        if seeds and seeds[-1] > LARGEST_SEED:
+            raise ConfigError(f"--seeds {text!r}: seeds go up to {LARGEST_SEED:,}")
         if len(seeds) > MAX_SEEDS:
             raise ConfigError(f"--seeds {text!r} names more than {MAX_SEEDS} seeds; split them")
     repeated = sorted({seed for seed in seeds if seeds.count(seed) > 1})

@@ -27,6 +27,11 @@ has trained alone. Every seed writes its own run folder, identical to a lone run
 checkpoint: the batch's checkpoint lives in the batch folder (:mod:`sb3_sigma.learning.runs`),
 which ``--resume`` continues. A lone run is K = 1.
 
+**Restarts** (``--restarts M``, :mod:`sb3_sigma.learning.restarts`). Each seed's M restarts
+are seeds of the batch like any other (restart r of seed s is seed s + 100,000 r), each with its
+run folder inside the seed's; once a seed's restarts have all ended, the seed's run folder
+receives the best one's models and results.
+
 **Forced starts in a batch** (thesis section 9.4, ``--force-policy``). Each seed's forcing phase
 ends at its own evaluation (:meth:`Trainer._maybe_end_forcing`), and from then on the seed keeps
 its own clock: its memory window restarts (``EpisodeMemory.clear`` of that seed), its epsilon
@@ -43,6 +48,7 @@ other seeds go on, and the process ends with that error once they finish.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -59,11 +65,18 @@ from ..core.problems import load_problem
 from ..core.simulate import sample_rows_batch, transition
 from ..errors import ConfigError, DivergedError, RunError
 from .allocator import keep_freed_memory
-from .config import RunConfig, flag, is_thesis_budget
+from .config import LARGEST_SEED, MAX_SEEDS, RunConfig, flag, is_thesis_budget, seeds_label
 from .exploration import Exploration
 from .footprint import check_run_size
 from .learners import build_learners, build_views, layouts_of, new_memory
 from .planning import Plan, plan_episode
+from .restarts import (
+    RESTART_SEED_STRIDE,
+    RESTARTS_SUFFIX,
+    restart_folder,
+    restart_seeds,
+    write_chosen,
+)
 from .runs import RunFolder
 
 #: ``Trainer.train``'s ``on_evaluation``: ``(trainer, evaluations per seed)``.
@@ -89,7 +102,11 @@ class Trainer:
     :param folder: where the checkpoint goes: the run folder of a lone run, the batch folder of a
         batch (a :class:`RunFolder` or its path).
     :param seeds: the seeds trained together (default: ``[config.seed]``, a lone run). The run
-        folders of a batch are ``config.seed_config(seed).run_name()`` beside ``folder``.
+        folders of a batch are ``config.seed_config(seed).run_name()`` beside ``folder``. With
+        ``config.restarts`` M > 1 each seed trains M restarts
+        (:mod:`~sb3_sigma.learning.restarts`): the batch is then one of restarts, and
+        :attr:`seeds`, :attr:`runs` and :attr:`configs` are theirs, while :attr:`run_seeds` and
+        :attr:`seed_runs` are the seeds' own.
     """
 
     def __init__(
@@ -97,23 +114,49 @@ class Trainer:
     ) -> None:
         self.config = config.validate()
         self.folder = folder if isinstance(folder, RunFolder) else RunFolder(Path(folder))
-        self.seeds = [config.seed] if seeds is None else [int(seed) for seed in seeds]
+        self.run_seeds = [config.seed] if seeds is None else [int(seed) for seed in seeds]
+        if len(set(self.run_seeds)) < len(self.run_seeds):
+            raise ConfigError(f"seeds {self.run_seeds} name a seed twice; name each once")
+        M = config.restarts
+        self.seeds = [r for seed in self.run_seeds for r in restart_seeds(seed, M)]
         K = len(self.seeds)
-        if len(set(self.seeds)) < K:
-            raise ConfigError(f"seeds {self.seeds} name a seed twice; name each once")
+        if M > 1 and (len(set(self.seeds)) < K or max(self.seeds) > LARGEST_SEED):
+            raise ConfigError(
+                f"--restarts {M} trains seed s + {RESTART_SEED_STRIDE:,} r as restart r of seed "
+                f"s; for seeds {seeds_label(self.run_seeds)} that gives a seed twice or above "
+                f"{LARGEST_SEED:,}: choose seeds below {RESTART_SEED_STRIDE:,}"
+            )
+        if K > MAX_SEEDS:
+            raise ConfigError(
+                f"{len(self.run_seeds)} seeds x --restarts {M} are {K} trainings in one process, "
+                f"more than {MAX_SEEDS}; train fewer seeds at once"
+            )
         if K > 1 and config.trains_alone:
             raise ConfigError(
                 f"{flag('force_policy')} with --optimizer {config.optimizer} trains one seed per "
                 "process (the optimizer's step count is shared by a batch's seeds, whose forcing "
-                "phases end apart); give one --seed, or use --optimizer rmsprop"
+                "phases end apart); give one --seed and --restarts 1, or use --optimizer rmsprop"
             )
         if config.device != "cpu" and not th.cuda.is_available():
             raise ConfigError(f"--device {config.device}: torch sees no GPU here; use --device cpu")
-        if K == 1:
-            self.configs, self.runs = [config], [self.folder]
+        if len(self.run_seeds) == 1:  # with restarts, the run folder beside their batch folder
+            self.seed_configs = [config]
+            home = self.folder.path if M == 1 else self.folder.path.parent / config.run_name()
+            self.seed_runs = [RunFolder(home)]
         else:
-            self.configs = [config.seed_config(seed) for seed in self.seeds]
-            self.runs = [RunFolder(self.folder.path.parent / c.run_name()) for c in self.configs]
+            self.seed_configs = [config.seed_config(seed) for seed in self.run_seeds]
+            self.seed_runs = [
+                RunFolder(self.folder.path.parent / c.run_name()) for c in self.seed_configs
+            ]
+        if M == 1:
+            self.configs, self.runs = self.seed_configs, self.seed_runs
+        else:  # restart r of a seed: that seed's run trained alone with the restart's seed
+            self.configs = [
+                dataclasses.replace(c, seed=seed, restarts=1, name=f"r{r}")
+                for c in self.seed_configs
+                for r, seed in enumerate(restart_seeds(c.seed, M))
+            ]
+            self.runs = [restart_folder(run, r) for run in self.seed_runs for r in range(M)]
         problem = load_problem(config.problem, config.discount)
         check_run_size(problem, config, n_seeds=K)
         th.set_num_threads(config.torch_threads)
@@ -171,19 +214,28 @@ class Trainer:
         seeds = [config.seed] if seeds is None else list(seeds)
         config.seed = seeds[0]
         log_dir = Path(config.log_dir)
-        name = config.run_name() if len(seeds) == 1 else config.batch_name(seeds)
+        lone = len(seeds) == 1 and config.restarts == 1
+        if len(seeds) > 1:
+            name = config.batch_name(seeds)
+        else:
+            name = config.run_name() + ("" if lone else RESTARTS_SUFFIX)
         folder = RunFolder(log_dir / name)
         folder.ensure_new()
         trainer = cls(config, folder, seeds)
-        for run in trainer.runs:
+        for run in trainer.seed_runs:
             run.ensure_new()
         folder.create(config, command)
-        if len(seeds) > 1:
-            names = [run.name for run in trainer.runs]
+        if not lone:
+            names = [run.name for run in trainer.seed_runs]
             folder.write_batch_record({"seeds": seeds, "runs": names})
-            for run, seed_config in zip(trainer.runs, trainer.configs, strict=True):
+            for run, seed_config in zip(trainer.seed_runs, trainer.seed_configs, strict=True):
                 run.create(seed_config, command)
                 run.write_batch_record({"batch": folder.name, "seed": seed_config.seed})
+        if config.restarts > 1:
+            for run, restart_config in zip(trainer.runs, trainer.configs, strict=True):
+                run.create(restart_config, command)
+                batch = Path("..", "..", folder.name)  # from <run>/restarts/r<r>
+                run.write_batch_record({"batch": str(batch), "seed": restart_config.seed})
         return trainer
 
     @classmethod
@@ -213,7 +265,7 @@ class Trainer:
         state = folder.load_checkpoint()
         trainer = cls(config, folder, seeds)
         trainer.load_state_dict(state)
-        finished = all(run.results.is_file() for run in trainer.runs)
+        finished = all(run.results.is_file() for run in trainer.runs + trainer.seed_runs)
         if trainer.iteration >= trainer.total_iterations and finished:
             raise RunError(f"{folder.path} already finished ({trainer.iteration} iterations)")
         return trainer
@@ -333,6 +385,7 @@ class Trainer:
             self.diverged[k], self.diverged_at[k] = str(why[k]), at
             if self.n_seeds > 1:
                 self._write_divergence(k)
+        self._choose_restarts()
         if any(self.diverged) and (self.n_seeds == 1 or not self.active):
             raise DivergedError(self.diverged[0] if self.n_seeds == 1 else "every seed diverged")
 
@@ -466,7 +519,7 @@ class Trainer:
                 writer.close()
         if self.active:
             self.finish(self.active)
-        results = [result for result in self.results if result is not None]
+        results = self.seed_results()
         self.folder.progress.unlink(missing_ok=True)  # it tells how far a run that trains is
         if any(self.diverged):
             seeds = [self.seeds[k] for k, why in enumerate(self.diverged) if why]
@@ -551,8 +604,30 @@ class Trainer:
             }
             run.write_results(result)
             self.results[k] = result
+        self._choose_restarts()
         if self.config.checkpoint_interval and not self.active:
             self.folder.save_checkpoint(self.state_dict())
+
+    def _choose_restarts(self) -> None:
+        """Give every seed whose restarts have all ended (finished or diverged) the best
+        restart's models and results (:func:`~sb3_sigma.learning.restarts.write_chosen`), once."""
+        M = self.config.restarts
+        if M == 1:
+            return
+        for j, run in enumerate(self.seed_runs):
+            members = range(j * M, (j + 1) * M)
+            ended = all(self.results[k] is not None or self.diverged[k] for k in members)
+            if ended and not run.results.is_file():
+                restarts = [self.runs[k] for k in members]
+                write_chosen(run, restarts, [self.seeds[k] for k in members], BEST_MARGIN)
+
+    def seed_results(self) -> list[dict]:
+        """The results of every seed that finished: its ``results.json`` (with restarts, the
+        chosen restart's)."""
+        if self.config.restarts == 1:
+            return [result for result in self.results if result is not None]
+        written = (run.read_results() for run in self.seed_runs)
+        return [r for r in written if r is not None and r.get("status") == "finished"]
 
     # --------------------------------------------------------------------- saving and restoring
     def state_dict(self) -> dict:
