@@ -3,12 +3,14 @@
 import dataclasses
 import json
 import zipfile
+from pathlib import Path
 
 import pytest
 import torch as th
 from test_scripts import assert_one_line_error, run
 
 from sb3_sigma.errors import ConfigError, DivergedError
+from sb3_sigma.experiments.report import Row, RunRecord
 from sb3_sigma.experiments.tune import parse_fixed
 from sb3_sigma.learning.config import RunConfig
 from sb3_sigma.learning.restarts import choose_restart, restart_seeds
@@ -144,3 +146,16 @@ def test_train_py_with_restarts_prints_the_chosen_runs_and_evaluate_reads_them(t
     run("evaluate.py", tmp_path / "q-s1", "--episodes", "10", cwd=tmp_path)
     refused = run("train.py", "--seed", "3", "--restarts", "0", *args, cwd=tmp_path, check=False)
     assert_one_line_error(refused, "--restarts")
+
+
+def test_a_report_counts_every_restart_in_a_run_s_cost():
+    """A run of 4 restarts in a process of 8 trainings that took 80 s cost 4 x 10 core-seconds;
+    a run without restarts in a process of 2 seeds that took 30 s, 15."""
+    restarts = {"wall_seconds": 80.0, "seeds_in_process": 8, "restarts": {"seeds": [0, 1, 2, 3]}}
+    plain = {"wall_seconds": 30.0, "seeds_in_process": 2}
+    runs = [
+        RunRecord(f"a-s{seed}", "a", None, seed, Path("."), "finished", results)
+        for seed, results in enumerate((restarts, plain))
+    ]
+    assert Row("a", "configuration", runs[:1], None).core_seconds() == 40.0
+    assert Row("a", "configuration", runs, None).core_seconds() == 27.5

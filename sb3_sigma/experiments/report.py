@@ -338,10 +338,13 @@ class Row:
         return [first for first in told if not math.isinf(first)], len(told)
 
     def core_seconds(self) -> float:
-        """The mean core time of a finished run: its ``wall_seconds`` shared by the seeds that
-        trained in its process (``seeds_in_process``; a batch's wall time is the batch's)."""
+        """The mean core time of a finished run: its ``wall_seconds`` shared by the trainings in
+        its process (``seeds_in_process``; a batch's wall time is the batch's), times its
+        restarts (``train.py --restarts``: each one such a training)."""
         shares = [
-            r.results.get("wall_seconds", math.nan) / r.results.get("seeds_in_process", 1)
+            r.results.get("wall_seconds", math.nan)
+            / r.results.get("seeds_in_process", 1)
+            * len(r.results.get("restarts", {}).get("seeds", [None]))
             for r in self.finished
         ]
         return float(np.mean(shares)) if shares else math.nan
