@@ -81,7 +81,8 @@ def test_the_run_is_its_best_restart_and_each_restart_is_its_seed_alone(tmp_path
     (expected,) = alone.train()
     restart = RunFolder(tmp_path / "g-s5" / "restarts" / "r1")
     assert networks(alone.folder) == networks(restart)
-    assert restart.read_results()["exact_value"] == expected["exact_value"]
+    value = restart.read_results()["exact_value"]  # batched evaluations sum in another order
+    assert value == pytest.approx(expected["exact_value"], rel=1e-12)
 
 
 def test_an_interrupted_run_with_restarts_resumes_to_the_same_choice(tmp_path):

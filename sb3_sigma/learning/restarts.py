@@ -1,7 +1,7 @@
 """Restarts (``train.py --restarts M``): M independent trainings of one seed, keep the best.
 
 Independent learners settle at equilibria of the Dec-POMDP, and which one depends on the seed
-(on Dec-Tiger's shared variants most seeds end at the same few non-optimal equilibria). A
+(on dectiger_skewed and 2generals most seeds end at the same few non-optimal equilibria). A
 restart is a fresh training from other initial networks and draws; with the model known, the
 exact value of each restart's final greedy policy picks the best, as JESP's random restarts do
 (beyond the thesis, which trains each seed once).
@@ -10,8 +10,9 @@ Restart r of seed s trains with seed s + 100,000 r: restart 0 is the plain run (
 is never below it, and ``--restarts 1`` is the run without restarts). The M restarts of every
 seed train as one seed-batched process, whose batch folder is ``<run>-restarts`` for one seed and
 the usual ``<name>-seeds<seeds>`` for several. Restart r of run folder ``<run>`` lives in
-``<run>/restarts/r<r>/``, a complete run folder of its own (the very numbers of
-``train.py --seed s + 100,000 r`` alone). Once they all end, the run folder receives the chosen
+``<run>/restarts/r<r>/``, a complete run folder of its own (the very networks of
+``train.py --seed s + 100,000 r`` alone; exact values to float64 rounding, which batched
+evaluations sum in another order). Once they all end, the run folder receives the chosen
 restart's ``models/``, ``best_models/``, ``tb/`` and ``results.json``, the latter with a
 ``"restarts"`` record of every restart's seed and value.
 """
