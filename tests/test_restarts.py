@@ -43,11 +43,11 @@ def test_restart_seeds_and_the_choice():
     assert restart_seeds(7, 3) == [7, 100_007, 200_007]
     assert restart_seeds(7, 1) == [7]
     finished = [{"status": "finished", "exact_value": value} for value in (1.0, 5.0, 5.0 + 1e-12)]
-    assert choose_restart(finished, 1e-9) == 1  # the first of values equal to float noise
-    assert choose_restart([*finished, {"status": "finished", "exact_value": 5.1}], 1e-9) == 3
+    assert choose_restart(finished) == 1  # the first of values equal to float noise
+    assert choose_restart([*finished, {"status": "finished", "exact_value": 5.1}]) == 3
     diverged = {"status": "diverged"}
-    assert choose_restart([diverged, None, finished[0]], 1e-9) == 2
-    assert choose_restart([diverged, diverged], 1e-9) is None
+    assert choose_restart([diverged, None, finished[0]]) == 2
+    assert choose_restart([diverged, diverged]) is None
 
 
 def test_the_run_is_its_best_restart_and_each_restart_is_its_seed_alone(tmp_path):

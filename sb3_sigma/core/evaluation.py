@@ -18,8 +18,19 @@ from .solve import solve
 #: Dec-Tiger values have 4 decimals).
 OPTIMAL_TOLERANCE = 1e-4
 
+#: An exact value beats another when it is higher by more than this (relative to
+#: max(1, |other|)): float noise never makes a new best, and of equal values the earliest stays.
+BEST_MARGIN = 1e-9
+
 #: The optimum is computed by enumeration only when it is this cheap (a fraction of a second).
 OPTIMUM_MAX_POLICIES = 5_000
+
+
+def beats(value: float, best: float | None) -> bool:
+    """Whether exact value ``value`` beats the best so far, ``best`` (``None``: none yet), by
+    more than :data:`BEST_MARGIN`: the one rule for the best evaluation of a run and the best
+    restart of a seed."""
+    return best is None or value > best + BEST_MARGIN * max(1.0, abs(best))
 
 
 def published_optimum(problem: DecPOMDP, horizon: int) -> float | None:

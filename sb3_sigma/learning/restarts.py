@@ -22,6 +22,7 @@ from __future__ import annotations
 import shutil
 from collections.abc import Sequence
 
+from ..core.evaluation import beats
 from .runs import RunFolder
 
 #: Restart r of seed s trains with seed ``s + r * RESTART_SEED_STRIDE``.
@@ -40,32 +41,27 @@ def restart_folder(run: RunFolder, r: int) -> RunFolder:
     return RunFolder(run.path / "restarts" / f"r{r}")
 
 
-def choose_restart(results: Sequence[dict | None], margin: float) -> int | None:
-    """The restart whose final exact value is the highest; of values within ``margin``
-    (relative to max(1, |best|)) of the highest, the first. ``None``: none finished."""
-    finished = [
-        (r, result["exact_value"])
-        for r, result in enumerate(results)
-        if result is not None and result.get("status") == "finished"
-    ]
-    if not finished:
-        return None
-    best = max(value for _, value in finished)
-    return next(r for r, value in finished if value >= best - margin * max(1.0, abs(best)))
+def choose_restart(results: Sequence[dict | None]) -> int | None:
+    """The finished restart with the highest final exact value, chosen as a run chooses its
+    best evaluation (:func:`~sb3_sigma.core.evaluation.beats`: of values equal to float noise,
+    the first). ``None``: none finished."""
+    chosen, best = None, None
+    for r, result in enumerate(results):
+        finished = result is not None and result.get("status") == "finished"
+        if finished and beats(result["exact_value"], best):
+            chosen, best = r, result["exact_value"]
+    return chosen
 
 
-def write_chosen(
-    run: RunFolder, members: Sequence[RunFolder], seeds: Sequence[int], margin: float
-) -> dict:
+def write_chosen(run: RunFolder, members: Sequence[RunFolder], seeds: Sequence[int]) -> dict:
     """Give ``run`` the models, TensorBoard events and results of its best restart (all of
     ``members`` have ended); ``results.json`` is written last, so a run interrupted here is
     chosen again on resume. Returns the run's results.
 
     :param seeds: each restart's training seed.
-    :param margin: :func:`choose_restart`'s.
     """
     results = [member.read_results() for member in members]
-    chosen = choose_restart(results, margin)
+    chosen = choose_restart(results)
     record = {
         "chosen": chosen,
         "seeds": list(seeds),

@@ -58,7 +58,7 @@ import numpy as np
 import torch as th
 from gymnasium.utils import seeding
 
-from ..core.evaluation import evaluate_policies_batch, known_optimum
+from ..core.evaluation import beats, evaluate_policies_batch, known_optimum
 from ..core.forcing import parse_forced_policy, reachable_follows
 from ..core.histories import extend_aoh
 from ..core.problems import load_problem
@@ -81,10 +81,6 @@ from .runs import RunFolder
 
 #: ``Trainer.train``'s ``on_evaluation``: ``(trainer, evaluations per seed)``.
 EvaluationCallback = Callable[["Trainer", list[dict | None]], None]
-
-#: An evaluation is the new best when its exact value beats the best so far by more than this
-#: (relative to max(1, |best|)): float noise never replaces it, the earliest of equal ones stays.
-BEST_MARGIN = 1e-9
 
 #: What ``results.json``'s ``"best"`` keeps of the best evaluation, besides its iteration.
 BEST_KEYS = ("exact_value", "optimal", "equilibrium")
@@ -422,16 +418,14 @@ class Trainer:
 
     def _keep_if_best(self, k: int, iteration: int, evaluation: dict, save: bool = True) -> None:
         """Make ``evaluation`` (at ``iteration``) seed ``k``'s best when its exact value beats
-        the best so far, saving the networks into ``best_models/`` (with ``save``: they are
-        those of ``iteration``). Evaluations of the forcing phase never count: the forced
-        policy is not the seed's own."""
+        the best so far (:func:`~sb3_sigma.core.evaluation.beats`), saving the networks into
+        ``best_models/`` (with ``save``: they are those of ``iteration``). Evaluations of the
+        forcing phase never count: the forced policy is not the seed's own."""
         ended = self.force_ended_at[k]
         if ended is None or iteration <= ended:
             return
-        best, value = self.best[k], evaluation["exact_value"]
-        if best is not None and value <= best["exact_value"] + BEST_MARGIN * max(
-            1.0, abs(best["exact_value"])
-        ):
+        best = self.best[k]
+        if not beats(evaluation["exact_value"], None if best is None else best["exact_value"]):
             return
         if save:
             self.runs[k].save_models(self.learners, k, best=True)
@@ -619,7 +613,7 @@ class Trainer:
             ended = all(self.results[k] is not None or self.diverged[k] for k in members)
             if ended and not run.results.is_file():
                 restarts = [self.runs[k] for k in members]
-                write_chosen(run, restarts, [self.seeds[k] for k in members], BEST_MARGIN)
+                write_chosen(run, restarts, [self.seeds[k] for k in members])
 
     def seed_results(self) -> list[dict]:
         """The results of every seed that finished: its ``results.json`` (with restarts, the
