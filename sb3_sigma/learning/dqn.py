@@ -136,7 +136,7 @@ class NextStepDQN(DQN):
         least :data:`SPARSE_MIN_HIDDEN` units). Every minibatch is then taken sparse: held
         once per distinct context it is never larger than the dense one, and one path for
         every minibatch keeps a seed's rounding the same alone and in a batch. CPU only."""
-        if not self.seed_batched or self.sparse_inputs == "off" or self.device.type != "cpu":
+        if self.sparse_inputs == "off" or not self.seed_batched or self.device.type != "cpu":
             return False  # on a GPU the dense batched products are the fast path
         first = self.policy.q_net.layers[0]
         wide = first.in_features >= SPARSE_MIN_INPUTS and first.out_features >= SPARSE_MIN_HIDDEN
@@ -402,7 +402,12 @@ class NextStepDQN(DQN):
     def sync_target(self) -> None:
         """Update the target network of every seed: copy the online network (``tau = 1``, the
         thesis) or move the target a fraction ``tau`` of the way (SB3's ``polyak_update``)."""
-        if self.tau == 1.0:  # copy_, as load_state_dict does, without its module walk
+        if self.tau == 1.0 and self.seed_batched:  # copy_, as load_state_dict does, layer by
+            with th.no_grad():  # layer without its (or parameters()'s) module walk
+                for target, online in zip(self.q_net_target.layers, self.q_net.layers, strict=True):
+                    target.weight.copy_(online.weight)
+                    target.bias.copy_(online.bias)
+        elif self.tau == 1.0:
             with th.no_grad():
                 for target, online in zip(
                     self.q_net_target.parameters(), self.q_net.parameters(), strict=True

@@ -162,10 +162,13 @@ class SeedBatchedQNetwork(BasePolicy):
     def column_forward(self, columns: th.Tensor, start: int) -> th.Tensor:
         """Layers ``start..`` on feature-major columns ``[K, width, B]`` (the activation before
         each layer but the first), giving ``[K, A, B]``."""
-        for j in range(start, len(self.layers)):
+        # forward() directly: the modules have no hooks, and their calls cost more than the
+        # products of a small network (profiled: ~20 % of a learner's forward pass)
+        layers, activation = self.layers, self.activation
+        for j in range(start, len(layers)):
             if j > 0:
-                columns = self.activation(columns)
-            columns = self.layers[j](columns)
+                columns = activation.forward(columns)
+            columns = layers[j].forward(columns)
         return columns
 
     def first_rows(self, columns: th.Tensor) -> th.Tensor:
