@@ -737,3 +737,20 @@ def test_a_sweep_on_a_fresh_clone_continues_from_the_committed_export(tmp_path, 
         record = first["runs"][f"a-s{seed}"]
         assert record["wall_seconds"] > 0 and record["attempts"] == 1
         assert last["runs"][f"a-s{seed}"] == record
+
+    # a configuration added to the file later, swept alone (--only) from the export: the other
+    # configurations' runs are copied in too, so that its export loses none of them
+    both = write_experiment(tmp_path, '[[configuration]]\nname = "a"\niterations = 100\n\n'
+                            '[[configuration]]\nname = "b"\niterations = 50\n')  # fmt: skip
+    added = tmp_path / "added"
+    result = run_sweep(both, *flags, "--only", "b", "--out", added, "--from-export", export,
+                       cwd=tmp_path)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert f"3 finished now, 0 already finished (3 copied from {export})" in result.stdout
+    assert cli_main(["report", str(added), "--export", str(export)]) == 0
+    final = _tree(export)
+    for seed in range(3):
+        assert final[f"a-s{seed}/results.json"] == exported[f"a-s{seed}/results.json"]
+        assert json.loads(final[f"b-s{seed}/results.json"])["iterations"] == 50
+    table = (export / "report" / "tiny.md").read_text()
+    assert "| a | 3 |" in table and "| b | 3 |" in table

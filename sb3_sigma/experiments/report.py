@@ -997,8 +997,9 @@ def export_results(sweep_dir: str | Path, export_dir: str | Path) -> list[Path]:
     ``results.json``, ``config.json`` and evaluation curve as :data:`CURVE_FILE`: no models,
     checkpoints or TensorBoard events. Files of a run that the sweep no longer has are removed,
     but a finished run is never lost (:func:`dropped_runs`), and exporting the same runs again
-    writes the same bytes. ``sb3-sigma report export_dir`` regenerates the sweep's tables from
-    it alone.
+    writes the same bytes (the manifest's runs in the file's order of configurations, then by
+    seed, however the sweep folder came by them). ``sb3-sigma report export_dir`` regenerates
+    the sweep's tables from it alone.
 
     :param sweep_dir: the sweep folder (or an earlier export).
     :param export_dir: the folder, e.g. ``experiments/results/table9.1``.
@@ -1020,9 +1021,16 @@ def export_results(sweep_dir: str | Path, export_dir: str | Path) -> list[Path]:
         )
     out.mkdir(parents=True, exist_ok=True)
     manifest = dict(sweep.manifest, exported_from=str(sweep.path))
+    order = [entry["name"] for entry in sweep.manifest.get("configurations", [])]
+
+    def place(item: tuple[str, dict]) -> tuple:  # by configuration, then seed: the same bytes
+        configuration = item[1].get("configuration")  # however the sweep came by its runs
+        at = order.index(configuration) if configuration in order else len(order)
+        return at, str(configuration), item[1].get("seed", 0), item[0]
+
     manifest["runs"] = {
         name: {key: value for key, value in entry.items() if key not in UNEXPORTED_RUN_KEYS}
-        for name, entry in sweep.manifest["runs"].items()
+        for name, entry in sorted(sweep.manifest["runs"].items(), key=place)
     }
     (out / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     written = [out / MANIFEST]

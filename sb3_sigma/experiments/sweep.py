@@ -620,7 +620,10 @@ class Manifest:
             "engine": engine,
             "seeds_per_process": plan.seeds_per_process,
             "configurations": _merge_configurations(
-                previous.get("configurations", []), experiment, {r.configuration for r in plan.runs}
+                previous.get("configurations", []),
+                experiment,
+                {r.configuration for r in plan.runs}
+                | {r["configuration"] for r in (imported or {}).values() if "configuration" in r},
             ),
             "groups": {
                 name: None if thesis is None else asdict(thesis)
@@ -726,7 +729,8 @@ def check_consistent(plan: SweepPlan) -> None:
 
 def changed_settings(plan: SweepPlan, spec: RunSpec, run_dir: Path) -> list[str]:
     """How the ``config.json`` in ``run_dir`` differs from the plan's run ``spec``, as
-    ``"key old -> new"`` (empty when it matches, or when there is no readable one)."""
+    ``"key old -> new"`` (empty when it matches, or when there is no readable one), in the
+    settings that can change its numbers (how often it was checkpointed cannot)."""
     path = RunFolder(run_dir).config
     if not path.is_file():
         return []
@@ -735,7 +739,7 @@ def changed_settings(plan: SweepPlan, spec: RunSpec, run_dir: Path) -> list[str]
     except json.JSONDecodeError:
         return []  # a run that died while starting; it is started again
     wanted = plan.configs[spec.name].to_dict()
-    ignored = {"log_dir", "progress", "name"}
+    ignored = {"log_dir", "progress", "name", "checkpoint_interval"}  # they change no number
     return [
         f"{key} {saved.get(key)!r} -> {wanted[key]!r}"
         for key in wanted
@@ -927,6 +931,7 @@ def run_sweep(
     client: Any = None,
     stream: TextIO | None = None,
     from_export: str | Path | None = None,
+    export_plan: SweepPlan | None = None,
 ) -> SweepSummary:
     """Execute every run of the plan not finished yet, in processes of up to
     ``plan.seeds_per_process`` seeds (:func:`plan_batches`); record outcomes in the manifest.
@@ -937,6 +942,9 @@ def run_sweep(
     :param scheduler: address of a running Dask scheduler (``tcp://host:8786``).
     :param client: an existing ``distributed.Client`` (e.g. on a dask-jobqueue cluster).
     :param from_export: first copy the finished runs of this export in (:func:`import_finished`).
+    :param export_plan: the runs to copy from the export (default: the plan's): with ``--only``,
+        the plan of every configuration of the file, so that the next export of the sweep
+        folder keeps the export's other configurations.
     :raises SweepError: the sweep folder is in use or holds runs of other settings.
     """
     if engine not in ENGINES:
@@ -946,7 +954,9 @@ def run_sweep(
     plan.out_dir.mkdir(parents=True, exist_ok=True)
     with _sweep_lock(plan.out_dir):
         check_consistent(plan)
-        imported = import_finished(plan, from_export) if from_export is not None else {}
+        imported = {}
+        if from_export is not None:
+            imported = import_finished(export_plan or plan, from_export)
         shutil.copyfile(plan.experiment.path, plan.out_dir / "experiment.toml")
         manifest = Manifest(plan, engine, imported)
         manifest.save()
@@ -1303,7 +1313,16 @@ def main(args: argparse.Namespace) -> int:
         experiment, out, args.budget, args.seeds, parse_assignments(args.assignments), only,
         args.seeds_per_process,
     )  # fmt: skip
-    summary = run_sweep(plan, args.engine, args.jobs, args.scheduler, from_export=args.from_export)
+    everything = None  # with --only, --from-export still copies every configuration's runs
+    if only and args.from_export is not None:
+        everything = plan_sweep(
+            experiment, out, args.budget, args.seeds, parse_assignments(args.assignments), None,
+            args.seeds_per_process,
+        )  # fmt: skip
+    summary = run_sweep(
+        plan, args.engine, args.jobs, args.scheduler, from_export=args.from_export,
+        export_plan=everything,
+    )  # fmt: skip
     imported = f" ({summary.imported} copied from {args.from_export})" if summary.imported else ""
     print(
         f"{experiment.name} ({plan.budget_words}): {summary.finished} finished now, "
