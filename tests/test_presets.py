@@ -27,6 +27,26 @@ def test_every_shipped_preset_is_valid_and_says_how_it_was_found(name):
         assert {"command", "trials", "seeds"} <= set(preset.found)
 
 
+def test_the_quick_start_preset_is_the_first_half_of_fast_oh_expected():
+    """``fast-oh-expected-5k`` stops ``fast-oh-expected`` at iteration 5,000: every setting but
+    the three that set the schedules' ends is the same, and its step size and epsilon at every
+    iteration are those of the 10,000-iteration run, to float rounding."""
+    from sb3_sigma.learning.learners import learning_rate
+
+    half = RunConfig(**load_preset("fast-oh-expected-5k").settings)
+    full = RunConfig(**load_preset("fast-oh-expected").settings)
+    ends = {"iterations", "learning_rate_final", "exploration_fraction"}
+    differ = {key for key in BUDGET_KEYS if getattr(half, key) != getattr(full, key)}
+    assert differ == ends and (half.iterations, full.iterations) == (5_000, 10_000)
+    half_rate, full_rate = learning_rate(half), learning_rate(full)
+    for iteration in range(half.iterations):
+        assert half.epsilon_at(iteration) == pytest.approx(full.epsilon_at(iteration), rel=1e-12)
+        rates = [rate(c.progress_remaining(iteration)) for rate, c in
+                 ((half_rate, half), (full_rate, full))]  # fmt: skip
+        assert rates[0] == pytest.approx(rates[1], rel=1e-12)
+    assert half.epsilon_at(999) > half.epsilon == half.epsilon_at(1_001)  # falls over 1,000
+
+
 def test_write_preset_reads_back(tmp_path):
     settings = {"learning_rate": 0.003, "hidden_sizes": [0, 16, 16], "double_dqn": True,
                 "loss": "huber", "exploration_initial_eps": 1.0, "batch_size": 32}  # fmt: skip
