@@ -2,11 +2,10 @@
 
 Three short budgets, none the thesis's: an older hand-made one (fewer iterations, a larger step
 size and rewards scaled by 0.02, dense first layers over the AOH statistic), the tuned
-``fast-oh`` preset, and ``fast-oh-expected-5k`` (the first 5,000 of ``fast-oh-expected``'s 10,000
-iterations, with expected rewards) of the README's quick start; each runs in half a minute to
-over a minute. (``fast``, over the
-AOH statistic, ends optimal for seed 9 too, but its two minutes repeat what the first test
-covers.)
+``fast-oh`` preset, and ``fast-oh-expected-5k`` (the first 5,000 of ``fast-oh-expected``'s
+10,000 iterations, with expected rewards) of the README's quick start; each runs in half a
+minute to over a minute. (``fast``, over the AOH statistic, ends optimal for seed 9 too, but its
+two minutes repeat what the first test covers.)
 Few seeds reach the optimum at these budgets, and which ones depends on float rounding: the seeds
 here were screened with the package's reproducible MKL setting (``sb3_sigma/__init__.py``),
 seeds 0-19 at the older budget (only 8 and 12 reach it; dense first layers,

@@ -739,12 +739,13 @@ def test_a_sweep_on_a_fresh_clone_continues_from_the_committed_export(tmp_path, 
         assert last["runs"][f"a-s{seed}"] == record
 
     # a configuration added to the file later, swept alone (--only) from the export: the other
-    # configurations' runs are copied in too, so that its export loses none of them
+    # configurations' runs are copied in too, so that its export loses none of them (and how
+    # often runs are checkpointed is no setting that differs: it changes no number)
     both = write_experiment(tmp_path, '[[configuration]]\nname = "a"\niterations = 100\n\n'
                             '[[configuration]]\nname = "b"\niterations = 50\n')  # fmt: skip
     added = tmp_path / "added"
     result = run_sweep(both, *flags, "--only", "b", "--out", added, "--from-export", export,
-                       cwd=tmp_path)  # fmt: skip
+                       "--set", "checkpoint_interval=25", cwd=tmp_path)  # fmt: skip
     assert result.returncode == 0, result.stderr
     assert f"3 finished now, 0 already finished (3 copied from {export})" in result.stdout
     assert cli_main(["report", str(added), "--export", str(export)]) == 0
