@@ -47,11 +47,12 @@ def run_preset(preset: str, iterations: int | None, folder: Path) -> dict:
         child = subprocess.Popen(command, stdout=out, stderr=err, cwd=ROOT)
         _, status, usage = os.wait4(child.pid, 0)  # this child's own CPU time and peak memory
         wall = time.perf_counter() - start
-        child.returncode = os.waitstatus_to_exitcode(status)
-        out.seek(0), err.seek(0)
+        code = os.waitstatus_to_exitcode(status)
+        out.seek(0)
+        err.seek(0)
         stdout, stderr = out.read(), err.read()
-    if child.returncode != 0:
-        sys.exit(f"{preset}: train.py failed ({child.returncode}): {stderr.strip()[-500:]}")
+    if code != 0:
+        sys.exit(f"{preset}: train.py failed ({code}): {stderr.strip()[-500:]}")
     found = SUMMARY.search(stdout)
     if found is None:
         sys.exit(f"{preset}: no summary line in the output of train.py")
