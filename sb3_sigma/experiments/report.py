@@ -1021,12 +1021,12 @@ def export_results(sweep_dir: str | Path, export_dir: str | Path) -> list[Path]:
         )
     out.mkdir(parents=True, exist_ok=True)
     manifest = dict(sweep.manifest, exported_from=str(sweep.path))
-    order = [entry["name"] for entry in sweep.manifest.get("configurations", [])]
+    rank = {entry["name"]: i for i, entry in enumerate(sweep.manifest.get("configurations", []))}
 
     def place(item: tuple[str, dict]) -> tuple:  # by configuration, then seed: the same bytes
-        configuration = item[1].get("configuration")  # however the sweep came by its runs
-        at = order.index(configuration) if configuration in order else len(order)
-        return at, str(configuration), item[1].get("seed", 0), item[0]
+        name, entry = item  # however the sweep came by its runs
+        configuration = entry.get("configuration")
+        return rank.get(configuration, len(rank)), str(configuration), entry.get("seed", 0), name
 
     manifest["runs"] = {
         name: {key: value for key, value in entry.items() if key not in UNEXPORTED_RUN_KEYS}

@@ -1309,16 +1309,16 @@ def main(args: argparse.Namespace) -> int:
     experiment = load_experiment(args.config)
     only = [n for n in args.only.split(",") if n] if args.only else None
     out = args.out or str(Path("sweeps") / f"{experiment.name}-{args.budget}")
-    plan = plan_sweep(
-        experiment, out, args.budget, args.seeds, parse_assignments(args.assignments), only,
-        args.seeds_per_process,
-    )  # fmt: skip
-    everything = None  # with --only, --from-export still copies every configuration's runs
-    if only and args.from_export is not None:
-        everything = plan_sweep(
-            experiment, out, args.budget, args.seeds, parse_assignments(args.assignments), None,
-            args.seeds_per_process,
-        )  # fmt: skip
+    overrides = parse_assignments(args.assignments)
+
+    def planned(names: list[str] | None) -> SweepPlan:
+        return plan_sweep(
+            experiment, out, args.budget, args.seeds, overrides, names, args.seeds_per_process
+        )
+
+    plan = planned(only)
+    # with --only, --from-export still copies every configuration's runs
+    everything = planned(None) if only and args.from_export is not None else None
     summary = run_sweep(
         plan, args.engine, args.jobs, args.scheduler, from_export=args.from_export,
         export_plan=everything,
