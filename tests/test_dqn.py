@@ -117,9 +117,10 @@ def test_save_is_a_standard_sb3_zip_and_load_relinks(trainer, tmp_path):
 
 def test_double_dqn_target_takes_the_action_of_the_successors_online_network(trainer):
     learner, successor = trainer.learners[1][1], trainer.learners[1][2]
+    generator = th.Generator().manual_seed(0)
     with th.no_grad():  # online and target networks apart, so that the two targets differ
         for p in successor.q_net.parameters():
-            p.add_(th.randn_like(p))
+            p.add_(th.randn(p.shape, generator=generator))
     assert _expected_loss(trainer, 1, 1, True) != pytest.approx(_expected_loss(trainer, 1, 1))
     expected = _expected_loss(trainer, 1, 1, double_dqn=True)
     learner.double_dqn = True
@@ -127,6 +128,59 @@ def test_double_dqn_target_takes_the_action_of_the_successors_online_network(tra
     learner.double_dqn = False
     successor.sync_target()
     assert learner.last_loss == pytest.approx(expected, rel=1e-5)
+
+
+def test_target_is_online_exactly_while_neither_network_has_changed(trainer):
+    learner, batch_size = trainer.learners[0][2], trainer.config.batch_size
+    learner.sync_target()
+    assert learner.target_is_online
+    learner.train(gradient_steps=1, batch_size=batch_size)
+    assert not learner.target_is_online
+    learner.sync_target()
+    with th.no_grad():
+        learner.q_net_target.layers[1].bias.mul_(1.0)  # any in-place write, even of the same bits
+    assert not learner.target_is_online
+    learner.sync_target()
+    learner.load_state_dict(copy.deepcopy(learner.state_dict()))
+    assert not learner.target_is_online
+    learner.tau = 0.5
+    learner.sync_target()
+    learner.tau = 1.0
+    assert not learner.target_is_online
+    learner.sync_target()
+    assert learner.target_is_online
+
+
+def test_double_dqn_skips_the_online_pass_of_a_successor_whose_target_is_online(
+    trainer, monkeypatch
+):
+    """Where the successor's target network equals its online network, double DQN's pick is the
+    plain maximum: the step skips the online pass and gives the full computation's bits."""
+    learner, successor = trainer.learners[1][0], trainer.learners[1][1]
+    successor.sync_target()
+    assert successor.target_is_online
+    state = copy.deepcopy(learner.state_dict())
+    online_passes, q_values = [], successor.q_values
+
+    def counted(observations, target=False):
+        online_passes.append(not target)
+        return q_values(observations, target)
+
+    monkeypatch.setattr(successor, "q_values", counted)
+    learner.double_dqn = True
+    try:
+        learner.train(gradient_steps=1, batch_size=trainer.config.batch_size)
+        skipped = [p.detach().clone() for p in learner.q_net.parameters()]
+        assert online_passes == [False]
+        learner.load_state_dict(state)
+        successor._synced = None  # as if the target had changed: the full double-DQN pass
+        learner.train(gradient_steps=1, batch_size=trainer.config.batch_size)
+        assert online_passes == [False, False, True]
+    finally:
+        learner.double_dqn = False
+        successor.sync_target()
+    for a, b in zip(skipped, learner.q_net.parameters(), strict=True):
+        assert th.equal(a, b)
 
 
 def test_soft_target_update_moves_the_target_tau_of_the_way(trainer):

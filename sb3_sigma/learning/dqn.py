@@ -118,6 +118,7 @@ class NextStepDQN(DQN):
                 raise ValueError(f"seeds need policy 'MlpPolicy', got {policy!r}")
             kwargs["policy_kwargs"] = {**(kwargs.get("policy_kwargs") or {}), "seeds": seeds}
         self.last_losses = np.full(len(seeds or [None]), np.nan)
+        self._synced: list[tuple[th.Tensor, int]] | None = None  # see target_is_online
         super().__init__(policy, env, **kwargs)
         self.set_logger(Logger(folder=None, output_formats=[]))  # the trainer logs; SB3 needs one
 
@@ -126,7 +127,7 @@ class NextStepDQN(DQN):
             seed = _drawn_seed() if self.seed is None else self.seed
             self.policy_kwargs = {**self.policy_kwargs, "seeds": [seed]}
         super()._setup_model()
-        self._install_lazy_rmsprop()
+        self._setup_sparse_path()
 
     @property
     def uses_sparse_inputs(self) -> bool:
@@ -135,18 +136,24 @@ class NextStepDQN(DQN):
         ``"auto"`` with at least :data:`SPARSE_MIN_INPUTS` inputs and a first layer of at
         least :data:`SPARSE_MIN_HIDDEN` units). Every minibatch is then taken sparse: held
         once per distinct context it is never larger than the dense one, and one path for
-        every minibatch keeps a seed's rounding the same alone and in a batch. CPU only."""
+        every minibatch keeps a seed's rounding the same alone and in a batch. CPU only.
+        Decided when the policy is built."""
+        return self._sparse
+
+    def _sparse_path(self) -> bool:
         if self.sparse_inputs == "off" or not self.seed_batched or self.device.type != "cpu":
             return False  # on a GPU the dense batched products are the fast path
         first = self.policy.q_net.layers[0]
         wide = first.in_features >= SPARSE_MIN_INPUTS and first.out_features >= SPARSE_MIN_HIDDEN
         return self.sparse_inputs == "on" or wide
 
-    def _install_lazy_rmsprop(self) -> None:
-        """On the sparse path: store the first layers column-major and replace the policy's torch
-        ``RMSprop`` by :class:`LazyRMSprop` (the same settings and state; its state dict is
-        torch RMSprop's) where ``lazy_rmsprop`` and the settings allow."""
-        if not self.uses_sparse_inputs:
+    def _setup_sparse_path(self) -> None:
+        """Decide :attr:`uses_sparse_inputs` for the policy just built; on the sparse path,
+        store the first layers column-major and replace the policy's torch ``RMSprop`` by
+        :class:`LazyRMSprop` (the same settings and state; its state dict is torch RMSprop's)
+        where ``lazy_rmsprop`` and the settings allow."""
+        self._sparse = self._sparse_path()
+        if not self._sparse:
             return
         for network in (self.policy.q_net, self.policy.q_net_target):
             column_major_(network.layers[0].weight)  # a column is then one contiguous row
@@ -182,7 +189,7 @@ class NextStepDQN(DQN):
     def _excluded_save_params(self) -> list[str]:
         # The memory is the run's, not the model's: a loaded learner gets none.
         excluded = ["successor", "replay_buffer_kwargs", "last_losses", "sparse_inputs"]
-        excluded.append("lazy_rmsprop")
+        excluded += ["lazy_rmsprop", "_sparse", "_synced"]
         return [*super()._excluded_save_params(), *excluded]
 
     def q_values(self, observations: th.Tensor, target: bool = False) -> th.Tensor:
@@ -216,7 +223,8 @@ class NextStepDQN(DQN):
             optimizer that counts its steps for every seed at once (Adam's bias correction)
             cannot leave a seed out.
         """
-        self.policy.set_training_mode(True)
+        if not self.policy.training:  # (a module walk, every step otherwise)
+            self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         loss_fn = getattr(F, LOSSES[self.loss])
         n_seeds = self.n_seeds
@@ -249,11 +257,11 @@ class NextStepDQN(DQN):
                     target = batch.rewards
                 else:
                     next_q = self.successor.q_values(batch.next_observations, target=True)
-                    if self.double_dqn:
+                    if self.double_dqn and not self.successor.target_is_online:
                         online = self.successor.q_values(batch.next_observations)
                         picks = online.argmax(dim=2, keepdim=True)
                         next_q = next_q.gather(2, picks).squeeze(2)
-                    else:
+                    else:  # (double DQN's pick from an online network equal to the target)
                         next_q = next_q.max(dim=2)[0]
                     target = batch.rewards + (1 - batch.dones) * self.gamma * next_q[..., None]
             if self._steps_in_closed_form(batch.observations):
@@ -275,7 +283,9 @@ class NextStepDQN(DQN):
             else:
                 per_seed = loss_fn(q, target, reduction="none").mean(dim=(1, 2))
                 loss, per_seed = per_seed.sum(), per_seed.detach()
-            self.policy.optimizer.zero_grad()
+            for group in self.policy.optimizer.param_groups:  # zero_grad(), without its
+                for parameter in group["params"]:  # dynamo guard and profiler record
+                    parameter.grad = None
             loss.backward()
             if math.isfinite(self.max_grad_norm):
                 parameters = list(self.policy.q_net.parameters())
@@ -415,6 +425,30 @@ class NextStepDQN(DQN):
                     target.copy_(online)
         else:
             polyak_update(self.q_net.parameters(), self.q_net_target.parameters(), self.tau)
+        copied = self.tau == 1.0
+        self._synced = [(p, p._version) for p in self._network_parameters()] if copied else None
+
+    def _network_parameters(self) -> list[th.Tensor]:
+        """The online then the target network's parameters (without a module walk where the
+        networks are seed-batched)."""
+        if not self.seed_batched:
+            return [*self.q_net.parameters(), *self.q_net_target.parameters()]
+        layers = [*self.q_net.layers, *self.q_net_target.layers]
+        return [parameter for layer in layers for parameter in (layer.weight, layer.bias)]
+
+    @property
+    def target_is_online(self) -> bool:
+        """The target network equals the online network bit for bit: both hold the tensors
+        that the last :meth:`sync_target` copied (``tau = 1``), and neither has changed since
+        (a gradient step, a load or any in-place write moves a tensor's version counter)."""
+        synced = self._synced
+        if synced is None:
+            return False
+        current = self._network_parameters()
+        if len(current) != len(synced):
+            return False
+        pairs = zip(current, synced, strict=True)
+        return all(p is q and p._version == version for p, (q, version) in pairs)
 
     def state_dict(self) -> dict:
         """Everything this learner needs to continue bit for bit (its checkpoint part), for the
@@ -461,7 +495,7 @@ class NextStepDQN(DQN):
             self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs
         ).to(self.device)
         self._create_aliases()
-        self._install_lazy_rmsprop()
+        self._setup_sparse_path()
         self._set_policy_and_optimizer(lone.state_dict(), lone.optimizer.state_dict())
 
     def _set_policy_and_optimizer(self, policy: dict, optimizer: dict) -> None:

@@ -106,8 +106,8 @@ def plan_episode(
                 th.from_numpy(layout.history_table).to(learner.device),
                 th.from_numpy(np.concatenate(parts, axis=1)).to(learner.device),
             )
-            finite = th.isfinite(q).flatten(1).all(dim=1).cpu().numpy()
-            if not finite.all():
+            if not th.isfinite(q).all():
+                finite = th.isfinite(q).flatten(1).all(dim=1).cpu().numpy()
                 if strict:
                     k = int(np.argmin(finite))
                     seed = f"seed {learner.seeds[k]}, " * (n_seeds > 1)
