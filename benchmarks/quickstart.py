@@ -4,6 +4,7 @@ the great majority of seeds exactly optimal (issue 11; not a test).
     python benchmarks/quickstart.py                  # the quick start and its baseline (~5 min)
     python benchmarks/quickstart.py --no-baseline    # the quick start alone (~2 min)
     python benchmarks/quickstart.py --iterations 500 # a shorter smoke run of both
+    python benchmarks/quickstart.py --against HEAD~3 # this code against an older commit's
 
 It runs the quick start's training command, ``train.py --preset fast-oh-expected-5k --seeds 0-7``,
 in a child process with one torch thread, and in the same run the command it replaced
@@ -13,6 +14,12 @@ evaluation included, as a user sees it), the seeds optimal at the end and by the
 the peak resident memory, then the ratios: the quick start's time over the 60-second target and
 over the baseline's. The machines are noisy (their speed drifts by a quarter within a day), so
 only figures of the same run compare.
+
+With ``--against REV`` the baseline is the quick start itself as the code of git revision REV
+(``git archive`` into the temporary folder) trains it, and the two run at the same time, one per
+core: the drift of the machine then slows both alike, so their ratio measures a change of speed
+(two CPU-bound processes on the two cores each take about twice as long as one alone, so their
+seconds are not the quick start's).
 """
 
 from __future__ import annotations
@@ -34,38 +41,68 @@ SEEDS = "0-7"
 SUMMARY = re.compile(r"(\d+) seeds, (\d+) optimal \((\d+) by their best models\)")
 
 
-def run_preset(preset: str, iterations: int | None, folder: Path) -> dict:
-    """One ``train.py`` child process: its wall and CPU seconds, peak memory and last line."""
-    command = [sys.executable, str(ROOT / "train.py"), "--preset", preset, "--seeds", SEEDS,
-               "--name", "quickstart", "--log-dir", str(folder), "--no-progress",
-               "--torch-threads", "1"]  # fmt: skip
-    if iterations is not None:
-        command += ["--iterations", str(iterations)]
-    folder.mkdir(parents=True)
-    with open(folder / "stdout.txt", "w+") as out, open(folder / "stderr.txt", "w+") as err:
-        start = time.perf_counter()
-        child = subprocess.Popen(command, stdout=out, stderr=err, cwd=ROOT)
-        _, status, usage = os.wait4(child.pid, 0)  # this child's own CPU time and peak memory
-        wall = time.perf_counter() - start
+class Child:
+    """One ``train.py`` child process of ``preset``, started at once.
+
+    :param label: its row's name in the table.
+    :param root: the source tree whose ``train.py`` it runs.
+    :param core: pin it to this CPU core (``None``: anywhere).
+    """
+
+    def __init__(
+        self, label: str, preset: str, iterations: int | None, folder: Path, root: Path = ROOT,
+        core: int | None = None,
+    ) -> None:  # fmt: skip
+        command = [sys.executable, str(root / "train.py"), "--preset", preset, "--seeds", SEEDS,
+                   "--name", "quickstart", "--log-dir", str(folder), "--no-progress",
+                   "--torch-threads", "1"]  # fmt: skip
+        if iterations is not None:
+            command += ["--iterations", str(iterations)]
+        folder.mkdir(parents=True)
+        self.label, self.folder = label, folder
+        pin = None if core is None else lambda: os.sched_setaffinity(0, {core})
+        with open(folder / "stdout.txt", "w") as out, open(folder / "stderr.txt", "w") as err:
+            self.start = time.perf_counter()
+            self.process = subprocess.Popen(
+                command, stdout=out, stderr=err, cwd=root, preexec_fn=pin
+            )
+
+    def wait(self) -> dict:
+        """Its wall and CPU seconds, peak memory and summary line, once it has ended."""
+        _, status, usage = os.wait4(self.process.pid, 0)  # its own CPU time and peak memory
+        wall = time.perf_counter() - self.start
         code = os.waitstatus_to_exitcode(status)
-        out.seek(0)
-        err.seek(0)
-        stdout, stderr = out.read(), err.read()
-    if code != 0:
-        sys.exit(f"{preset}: train.py failed ({code}): {stderr.strip()[-500:]}")
-    found = SUMMARY.search(stdout)
-    if found is None:
-        sys.exit(f"{preset}: no summary line in the output of train.py")
-    seeds, optimal, best = map(int, found.groups())
-    return {
-        "preset": preset,
-        "wall": wall,
-        "cpu": usage.ru_utime + usage.ru_stime,
-        "seeds": seeds,
-        "optimal": optimal,
-        "best": best,
-        "peak_mb": usage.ru_maxrss / 1024,  # Linux: KiB
-    }
+        self.process.returncode = code
+        stdout = (self.folder / "stdout.txt").read_text()
+        stderr = (self.folder / "stderr.txt").read_text()
+        if code != 0:
+            sys.exit(f"{self.label}: train.py failed ({code}): {stderr.strip()[-500:]}")
+        found = SUMMARY.search(stdout)
+        if found is None:
+            sys.exit(f"{self.label}: no summary line in the output of train.py")
+        seeds, optimal, best = map(int, found.groups())
+        return {
+            "preset": self.label,
+            "wall": wall,
+            "cpu": usage.ru_utime + usage.ru_stime,
+            "seeds": seeds,
+            "optimal": optimal,
+            "best": best,
+            "peak_mb": usage.ru_maxrss / 1024,  # Linux: KiB
+        }
+
+
+def export_revision(revision: str, folder: Path) -> Path:
+    """The source tree of git ``revision`` of this repository, written into ``folder``."""
+    folder.mkdir(parents=True)
+    archive = subprocess.run(
+        ["git", "-C", str(ROOT), "archive", "--format=tar", revision],
+        capture_output=True, check=False,
+    )  # fmt: skip
+    if archive.returncode != 0:
+        sys.exit(f"--against {revision}: {archive.stderr.decode().strip()} (give a commit)")
+    subprocess.run(["tar", "-x", "-C", str(folder)], input=archive.stdout, check=True)
+    return folder
 
 
 def main() -> None:
@@ -74,14 +111,31 @@ def main() -> None:
                         help="train this many iterations instead of each preset's own")  # fmt: skip
     parser.add_argument("--no-baseline", action="store_true",
                         help=f"skip the baseline ({BASELINE})")  # fmt: skip
+    parser.add_argument("--against", metavar="REV", default=None,
+                        help="the baseline: the quick start as git revision REV's code trains "
+                        "it, run at the same time on the other core")  # fmt: skip
     args = parser.parse_args()
-    presets = [QUICK_START] + ([] if args.no_baseline else [BASELINE])
+    if args.against is not None and args.no_baseline:
+        sys.exit("--against gives the baseline and --no-baseline drops it; give one of them")
     rows = []
     with tempfile.TemporaryDirectory(prefix="sb3-sigma-quickstart-") as scratch:
-        for preset in presets:
-            rows.append(run_preset(preset, args.iterations, Path(scratch) / preset))
+        scratch = Path(scratch)
+        if args.against is not None:
+            old = export_revision(args.against, scratch / "revision")
+            cores = [0, 1] if (os.cpu_count() or 1) >= 2 else [None, None]
+            children = [
+                Child(QUICK_START, QUICK_START, args.iterations, scratch / "this", core=cores[0]),
+                Child(f"{QUICK_START} at {args.against}", QUICK_START, args.iterations,
+                      scratch / "that", root=old, core=cores[1]),
+            ]  # fmt: skip
+            rows = [child.wait() for child in children]
+        else:
+            for preset in [QUICK_START] + ([] if args.no_baseline else [BASELINE]):
+                rows.append(Child(preset, preset, args.iterations, scratch / preset).wait())
+    together = ", the two at once, one per core" if args.against else ""
     print(f"train.py --preset PRESET --seeds {SEEDS} (one torch thread"
-          + (f", {args.iterations} iterations" if args.iterations else "") + "):")  # fmt: skip
+          + (f", {args.iterations} iterations" if args.iterations else "")
+          + together + "):")  # fmt: skip
     print("| preset | wall s | CPU s | optimal at the end | by best models | peak MB |")
     print("|---|---|---|---|---|---|")
     for row in rows:
@@ -89,6 +143,10 @@ def main() -> None:
               f"{row['optimal']} / {row['seeds']} | {row['best']} / {row['seeds']} | "
               f"{row['peak_mb']:.0f} |")  # fmt: skip
     quick = rows[0]
+    if args.against is not None:
+        ratio, cpu = quick["wall"] / rows[1]["wall"], quick["cpu"] / rows[1]["cpu"]
+        print(f"this code / {args.against}'s: {ratio:.3f} of its wall time, {cpu:.3f} of its CPU")
+        return
     verdict = "met" if quick["wall"] < TARGET_SECONDS else "missed"
     if args.iterations is not None:
         verdict = "no verdict: not the presets' own iterations"
