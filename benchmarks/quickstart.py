@@ -18,8 +18,7 @@ only figures of the same run compare.
 With ``--against REV`` the baseline is the quick start itself as the code of git revision REV
 (``git archive`` into the temporary folder) trains it, and the two run at the same time, one per
 core: the drift of the machine then slows both alike, so their ratio measures a change of speed
-(two CPU-bound processes on the two cores each take about twice as long as one alone, so their
-seconds are not the quick start's).
+(their seconds are not the quick start's alone: the two share the machine).
 """
 
 from __future__ import annotations
@@ -68,7 +67,8 @@ class Child:
             )
 
     def wait(self) -> dict:
-        """Its wall and CPU seconds, peak memory and summary line, once it has ended."""
+        """Its wall and CPU seconds, peak memory and summary line, once it has ended (or
+        ``error``, why it gave none)."""
         _, status, usage = os.wait4(self.process.pid, 0)  # its own CPU time and peak memory
         wall = time.perf_counter() - self.start
         code = os.waitstatus_to_exitcode(status)
@@ -76,12 +76,13 @@ class Child:
         stdout = (self.folder / "stdout.txt").read_text()
         stderr = (self.folder / "stderr.txt").read_text()
         if code != 0:
-            sys.exit(f"{self.label}: train.py failed ({code}): {stderr.strip()[-500:]}")
+            return {"error": f"{self.label}: train.py failed ({code}): {stderr.strip()[-500:]}"}
         found = SUMMARY.search(stdout)
         if found is None:
-            sys.exit(f"{self.label}: no summary line in the output of train.py")
+            return {"error": f"{self.label}: no summary line in the output of train.py"}
         seeds, optimal, best = map(int, found.groups())
         return {
+            "error": None,
             "preset": self.label,
             "wall": wall,
             "cpu": usage.ru_utime + usage.ru_stime,
@@ -128,10 +129,15 @@ def main() -> None:
                 Child(f"{QUICK_START} at {args.against}", QUICK_START, args.iterations,
                       scratch / "that", root=old, core=cores[1]),
             ]  # fmt: skip
-            rows = [child.wait() for child in children]
+            rows = [child.wait() for child in children]  # both end before anything exits
         else:
             for preset in [QUICK_START] + ([] if args.no_baseline else [BASELINE]):
                 rows.append(Child(preset, preset, args.iterations, scratch / preset).wait())
+                if rows[-1]["error"]:
+                    break
+    for row in rows:
+        if row["error"]:
+            sys.exit(row["error"])
     together = ", the two at once, one per core" if args.against else ""
     print(f"train.py --preset PRESET --seeds {SEEDS} (one torch thread"
           + (f", {args.iterations} iterations" if args.iterations else "")

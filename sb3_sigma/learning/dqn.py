@@ -119,6 +119,7 @@ class NextStepDQN(DQN):
             kwargs["policy_kwargs"] = {**(kwargs.get("policy_kwargs") or {}), "seeds": seeds}
         self.last_losses = np.full(len(seeds or [None]), np.nan)
         self._synced: list[tuple[th.Tensor, int]] | None = None  # see target_is_online
+        self._sparse = False  # see uses_sparse_inputs
         super().__init__(policy, env, **kwargs)
         self.set_logger(Logger(folder=None, output_formats=[]))  # the trainer logs; SB3 needs one
 
@@ -440,7 +441,8 @@ class NextStepDQN(DQN):
     def target_is_online(self) -> bool:
         """The target network equals the online network bit for bit: both hold the tensors
         that the last :meth:`sync_target` copied (``tau = 1``), and neither has changed since
-        (a gradient step, a load or any in-place write moves a tensor's version counter)."""
+        (a gradient step, a load or any in-place write moves a tensor's version counter; a
+        write through ``.data`` does not, so none may change one network alone)."""
         synced = self._synced
         if synced is None:
             return False
