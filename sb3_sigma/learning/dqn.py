@@ -204,7 +204,11 @@ class NextStepDQN(DQN):
         return network(observations)
 
     def train(
-        self, gradient_steps: int, batch_size: int = 100, learning: np.ndarray | None = None
+        self,
+        gradient_steps: int,
+        batch_size: int = 100,
+        learning: np.ndarray | None = None,
+        defer_step: bool = False,
     ) -> None:
         """``gradient_steps`` steps of the next-timestep TD loss (Eq. 4.2.1) for every seed.
 
@@ -223,6 +227,9 @@ class NextStepDQN(DQN):
             restarted waits for ``learning_starts`` episodes while its companions learn). An
             optimizer that counts its steps for every seed at once (Adam's bias correction)
             cannot leave a seed out.
+        :param defer_step: compute the gradients and leave them for the caller's optimizer
+            step (one gradient step, every seed learning): the trainer steps every learner's
+            Adam at once (:func:`~sb3_sigma.learning.joint_adam.step_together`).
         """
         if not self.policy.training:  # (a module walk, every step otherwise)
             self.policy.set_training_mode(True)
@@ -240,6 +247,8 @@ class NextStepDQN(DQN):
         first = self.policy.q_net.layers[0] if self.seed_batched else None
         if learning is not None and learning.all():
             learning = None
+        if defer_step and (gradient_steps != 1 or learning is not None):
+            raise ValueError("defer_step takes one gradient step with every seed learning")
         held, only = None, {}  # a buffer that is not the run's memory takes no `learning`
         if learning is not None:
             parameters = self.policy.q_net.parameters()
@@ -265,7 +274,7 @@ class NextStepDQN(DQN):
                     else:  # (double DQN's pick from an online network equal to the target)
                         next_q = next_q.max(dim=2)[0]
                     target = batch.rewards + (1 - batch.dones) * self.gamma * next_q[..., None]
-            if self._steps_in_closed_form(batch.observations):
+            if not defer_step and self._steps_in_closed_form(batch.observations):
                 losses.append(self._linear_step(batch.observations, batch.actions, target))
                 continue
             rows = None  # the first weight's rows on the sparse minibatch's columns
@@ -295,7 +304,8 @@ class NextStepDQN(DQN):
                 clip_grad_norm_per_seed_(parameters, self.max_grad_norm)
             if rows is not None:
                 self._set_first_layer_grad(first.weight, batch.observations, rows)
-            self.policy.optimizer.step()
+            if not defer_step:
+                self.policy.optimizer.step()
             losses.append(per_seed)
         if held is not None:
             held.put_back()

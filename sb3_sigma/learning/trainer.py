@@ -68,6 +68,7 @@ from .allocator import keep_freed_memory
 from .config import LARGEST_SEED, MAX_SEEDS, RunConfig, flag, is_thesis_budget, seeds_label
 from .exploration import Exploration
 from .footprint import check_run_size
+from .joint_adam import step_together
 from .learners import build_learners, build_views, layouts_of, new_memory
 from .planning import Plan, plan_episode
 from .restarts import (
@@ -317,17 +318,25 @@ class Trainer:
         learning = self.memory.sizes >= self.config.learning_starts
         if learning.any():
             remaining = self.config.progress_remaining(since[0])  # unforced: since = iteration
+            # No learner reads another's parameters after its step (learner (i, t) reads its
+            # successor's, which steps after it), so every Adam can step at the end, at once.
+            c = self.config
+            joint = c.optimizer == "adam" and c.gradient_steps == 1 and learning.all()
             for i in range(n):
                 for t in range(h):
                     learner = self.learners[i][t]
                     learner._current_progress_remaining = remaining  # for the step size's schedule
-                    learner.train(self.config.gradient_steps, self.config.batch_size, learning)
+                    learner.train(c.gradient_steps, c.batch_size, learning, defer_step=joint)
                     losses = learner.last_losses
                     finite = np.isfinite(losses) | ~learning
                     if not finite.all():
                         why = np.where(finite, "", f"agent {i} at t={t} has a non-finite loss")
                         self._diverge(why, at)
                     self.loss_sums[:, i, t] += np.where(finite & learning, losses, 0.0)
+            if joint:
+                step_together(
+                    [learner.policy.optimizer for chain in self.learners for learner in chain]
+                )
             self.loss_counts += learning
         if self.iteration % self.config.target_update_interval == 0:
             for chain in self.learners:
