@@ -4,9 +4,9 @@ Every learner owns a torch ``Adam`` (SB3's ``policy.optimizer``, saved, loaded a
 with it). Adam is elementwise and its step count is per parameter, so where the optimizers share
 their settings the step of all of them is the step of each: :func:`step_together` hands all
 their parameters and states to one call of torch's own functional ``adam`` with its multi-tensor
-(``foreach``) kernels. It gives the bits of each optimizer's ``step()`` (``tests/test_dqn.py``)
-without six times its per-call cost (the quick start's six learners: 0.77 instead of 1.45 ms an
-iteration in a micro-benchmark).
+(``foreach``) kernels. It gives the bits of each optimizer's ``step()``
+(``tests/test_joint_adam.py``) without six times its per-call cost (the quick start's six
+learners: 0.77 instead of 1.45 ms an iteration in a micro-benchmark).
 """
 
 from __future__ import annotations
