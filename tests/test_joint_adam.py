@@ -52,11 +52,8 @@ def test_step_together_gives_the_bits_of_each_optimizers_step():
         assert a_opt.state_dict()["param_groups"] == j_opt.state_dict()["param_groups"]
 
 
-@pytest.mark.parametrize(
-    "change",
-    ["lr", "amsgrad", "rmsprop", "two groups"],
-)
-def test_optimizers_that_cannot_share_a_step_take_their_own(change):
+def _changed(change: str) -> tuple[list[list[th.Tensor]], list[th.optim.Optimizer]]:
+    """Optimizers after their first step (states created), then made unable to share one."""
     params, optimizers = _optimizers()
     _set_grads(params, 0)
     step_together(optimizers)  # the first step: each its own, which creates the states
@@ -71,11 +68,24 @@ def test_optimizers_that_cannot_share_a_step_take_their_own(change):
         optimizers[0] = th.optim.Adam([{"params": params[0][:2]}, {"params": params[0][2:]}])
     for optimizer in optimizers:  # every state exists
         optimizer.step()
-    assert not can_step_together(optimizers)
-    before = [p.detach().clone() for net in params for p in net]
-    step_together(optimizers)  # each its own step()
-    after = [p.detach() for net in params for p in net]
-    assert all(not th.equal(a, b) for a, b in zip(before, after, strict=True))
+    return params, optimizers
+
+
+@pytest.mark.parametrize("change", ["lr", "amsgrad", "rmsprop", "two groups"])
+def test_optimizers_that_cannot_share_a_step_take_their_own(change):
+    """A joint call would get these wrong (one lr, no AMSGrad, Adam for RMSprop): each steps."""
+    together_params, together = _changed(change)
+    each_params, each = _changed(change)
+    assert not can_step_together(together)
+    for step in range(1, 4):
+        _set_grads(together_params, step)
+        _set_grads(each_params, step)
+        step_together(together)
+        for optimizer in each:
+            optimizer.step()
+    for t_net, e_net in zip(together_params, each_params, strict=True):
+        for t, e in zip(t_net, e_net, strict=True):
+            assert th.equal(t, e)
 
 
 def _adam_trainer(tmp_path, name: str) -> Trainer:
