@@ -64,6 +64,8 @@ def _changed(change: str) -> tuple[list[list[th.Tensor]], list[th.optim.Optimize
         optimizers = [th.optim.Adam(net, amsgrad=True) for net in params]
     elif change == "rmsprop":
         optimizers[2] = th.optim.RMSprop(params[2])
+    elif change == "rmsprop first":
+        optimizers[0] = th.optim.RMSprop(params[0])
     else:
         optimizers[0] = th.optim.Adam([{"params": params[0][:2]}, {"params": params[0][2:]}])
     for optimizer in optimizers:  # every state exists
@@ -71,7 +73,7 @@ def _changed(change: str) -> tuple[list[list[th.Tensor]], list[th.optim.Optimize
     return params, optimizers
 
 
-@pytest.mark.parametrize("change", ["lr", "amsgrad", "rmsprop", "two groups"])
+@pytest.mark.parametrize("change", ["lr", "amsgrad", "rmsprop", "rmsprop first", "two groups"])
 def test_optimizers_that_cannot_share_a_step_take_their_own(change):
     """A joint call would get these wrong (one lr, no AMSGrad, Adam for RMSprop): each steps."""
     together_params, together = _changed(change)

@@ -423,21 +423,16 @@ class NextStepDQN(DQN):
     def sync_target(self) -> None:
         """Update the target network of every seed: copy the online network (``tau = 1``, the
         thesis) or move the target a fraction ``tau`` of the way (SB3's ``polyak_update``)."""
-        if self.tau == 1.0 and self.seed_batched:  # copy_, as load_state_dict does, layer by
-            with th.no_grad():  # layer without its (or parameters()'s) module walk
-                for target, online in zip(self.q_net_target.layers, self.q_net.layers, strict=True):
-                    target.weight.copy_(online.weight)
-                    target.bias.copy_(online.bias)
-        elif self.tau == 1.0:
-            with th.no_grad():
-                for target, online in zip(
-                    self.q_net_target.parameters(), self.q_net.parameters(), strict=True
-                ):
-                    target.copy_(online)
-        else:
+        if self.tau != 1.0:
             polyak_update(self.q_net.parameters(), self.q_net_target.parameters(), self.tau)
-        copied = self.tau == 1.0
-        self._synced = [(p, p._version) for p in self._network_parameters()] if copied else None
+            self._synced = None
+            return
+        parameters = self._network_parameters()
+        half = len(parameters) // 2
+        with th.no_grad():  # copy_, as load_state_dict does, without its module walk
+            for target, online in zip(parameters[half:], parameters[:half], strict=True):
+                target.copy_(online)
+        self._synced = [(parameter, parameter._version) for parameter in parameters]
 
     def _network_parameters(self) -> list[th.Tensor]:
         """The online then the target network's parameters (without a module walk where the

@@ -59,13 +59,13 @@ def can_step_together(optimizers: Sequence[th.optim.Optimizer]) -> bool:
     if not optimizers:
         return False
     first = optimizers[0].param_groups[0]
+    if any(first.get(key) for key in ("amsgrad", "capturable", "differentiable", "fused")):
+        return False
     for optimizer in optimizers:
         if type(optimizer) is not th.optim.Adam or len(optimizer.param_groups) != 1:
             return False
         group = optimizer.param_groups[0]
         if any(group[key] != first[key] for key in SHARED_SETTINGS):
-            return False
-        if group["amsgrad"] or group["capturable"] or group["differentiable"] or group["fused"]:
             return False
         for parameter in group["params"]:
             if parameter.is_complex() or parameter.grad is not None and parameter.grad.is_sparse:
