@@ -18,12 +18,21 @@ only figures of the same run compare.
 With ``--against REV`` the baseline is the quick start itself as the code of git revision REV
 (``git archive`` into the temporary folder) trains it, and the two run at the same time, one per
 core: the drift of the machine then slows both alike, so their ratio measures a change of speed
-(their seconds are not the quick start's alone: the two share the machine).
+(their seconds are not the quick start's alone: the two share the machine). The two cores differ
+too (by 5 % in one run of the same code on both), so ``--rounds`` (default 2) runs the pair again
+with the cores swapped and prints the geometric mean of the rounds' ratios.
+
+The machine's speed is measured too, before and after the runs (:func:`reference_seconds`): a
+fixed pure-Python loop and small torch products. On the development machine (2 cores of an AMD
+EPYC) each takes about 0.25 s at full speed; at times its host slows it to half its speed or less
+(up to 0.6 and 1.2 s), with no CPU time reported stolen, and every workload, the quick start
+included, then takes about twice as long.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import re
 import subprocess
@@ -70,6 +79,10 @@ class Child:
         """Its wall and CPU seconds, peak memory and summary line, once it has ended (or
         ``error``, why it gave none)."""
         _, status, usage = os.wait4(self.process.pid, 0)  # its own CPU time and peak memory
+        return self.ended(status, usage)
+
+    def ended(self, status: int, usage) -> dict:
+        """:meth:`wait`'s row, from the status and resource usage ``os.wait4`` gave just now."""
         wall = time.perf_counter() - self.start
         code = os.waitstatus_to_exitcode(status)
         self.process.returncode = code
@@ -91,6 +104,44 @@ class Child:
             "best": best,
             "peak_mb": usage.ru_maxrss / 1024,  # Linux: KiB
         }
+
+
+def reference_seconds() -> tuple[float, float]:
+    """The machine's speed at this moment: the best of three timings of a fixed pure-Python loop
+    and of 10,000 small batched matrix products on one torch thread (8 x [32, 64] @ [64, 64], a
+    learner's hidden layer in the quick start). On the development machine at full speed they
+    take about 0.25 s each; while its host slows it, up to 0.6 and 1.2 s."""
+    import torch as th
+
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    columns, weights = th.ones(8, 32, 64), th.ones(8, 64, 64)
+    loop, products = [], []
+    for _ in range(3):
+        start = time.perf_counter()
+        sum(i * i for i in range(5_000_000))
+        loop.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        for _ in range(10_000):
+            th.bmm(columns, weights)
+        products.append(time.perf_counter() - start)
+    th.set_num_threads(threads)
+    return min(loop), min(products)
+
+
+def geometric_mean(values: list[float]) -> float:
+    return math.exp(sum(math.log(value) for value in values) / len(values))
+
+
+def wait_all(children: list[Child]) -> list[dict]:
+    """The rows of ``children``, in their order, each timed when it ended (whichever first)."""
+    by_pid = {child.process.pid: child for child in children}
+    rows = {}
+    while by_pid:
+        pid, status, usage = os.wait4(-1, 0)
+        if pid in by_pid:
+            rows[pid] = by_pid.pop(pid).ended(status, usage)
+    return [rows[child.process.pid] for child in children]
 
 
 def export_revision(revision: str, folder: Path) -> Path:
@@ -115,21 +166,31 @@ def main() -> None:
     parser.add_argument("--against", metavar="REV", default=None,
                         help="the baseline: the quick start as git revision REV's code trains "
                         "it, run at the same time on the other core")  # fmt: skip
+    parser.add_argument("--rounds", type=int, default=2,
+                        help="with --against: this many runs of the two, the cores swapped each "
+                        "round; the ratio is their geometric mean")  # fmt: skip
     args = parser.parse_args()
+    if args.rounds < 1:
+        sys.exit(f"--rounds must be at least 1, got {args.rounds}")
     if args.against is not None and args.no_baseline:
         sys.exit("--against gives the baseline and --no-baseline drops it; give one of them")
-    rows = []
+    rows, reference = [], [reference_seconds()]
     with tempfile.TemporaryDirectory(prefix="sb3-sigma-quickstart-") as scratch:
         scratch = Path(scratch)
         if args.against is not None:
             old = export_revision(args.against, scratch / "revision")
             cores = [0, 1] if (os.cpu_count() or 1) >= 2 else [None, None]
-            children = [
-                Child(QUICK_START, QUICK_START, args.iterations, scratch / "this", core=cores[0]),
-                Child(f"{QUICK_START} at {args.against}", QUICK_START, args.iterations,
-                      scratch / "that", root=old, core=cores[1]),
-            ]  # fmt: skip
-            rows = [child.wait() for child in children]  # both end before anything exits
+            for round_ in range(args.rounds):  # the cores swap each round: they differ too
+                this, that = cores if round_ % 2 == 0 else cores[::-1]
+                children = [
+                    Child(QUICK_START, QUICK_START, args.iterations,
+                          scratch / f"this{round_}", core=this),
+                    Child(f"{QUICK_START} at {args.against}", QUICK_START, args.iterations,
+                          scratch / f"that{round_}", root=old, core=that),
+                ]  # fmt: skip
+                rows += wait_all(children)  # both end before anything exits
+                if any(row["error"] for row in rows):
+                    break
         else:
             for preset in [QUICK_START] + ([] if args.no_baseline else [BASELINE]):
                 rows.append(Child(preset, preset, args.iterations, scratch / preset).wait())
@@ -138,6 +199,7 @@ def main() -> None:
     for row in rows:
         if row["error"]:
             sys.exit(row["error"])
+    reference.append(reference_seconds())
     together = ", the two at once, one per core" if args.against else ""
     print(f"train.py --preset PRESET --seeds {SEEDS} (one torch thread"
           + (f", {args.iterations} iterations" if args.iterations else "")
@@ -148,10 +210,18 @@ def main() -> None:
         print(f"| {row['preset']} | {row['wall']:.1f} | {row['cpu']:.1f} | "
               f"{row['optimal']} / {row['seeds']} | {row['best']} / {row['seeds']} | "
               f"{row['peak_mb']:.0f} |")  # fmt: skip
+    (loop, products), (loop_after, products_after) = reference
+    print(f"machine speed (reference_seconds): a fixed Python loop {loop:.2f} s before the runs, "
+          f"{loop_after:.2f} s after; 10,000 small products {products:.2f} s, then "
+          f"{products_after:.2f} s")  # fmt: skip
     quick = rows[0]
     if args.against is not None:
-        ratio, cpu = quick["wall"] / rows[1]["wall"], quick["cpu"] / rows[1]["cpu"]
-        print(f"this code / {args.against}'s: {ratio:.3f} of its wall time, {cpu:.3f} of its CPU")
+        pairs = list(zip(rows[::2], rows[1::2], strict=True))  # (this code, REV) per round
+        walls = [mine["wall"] / theirs["wall"] for mine, theirs in pairs]
+        cpus = [mine["cpu"] / theirs["cpu"] for mine, theirs in pairs]
+        each = ", ".join(f"{ratio:.3f}" for ratio in walls)
+        print(f"this code / {args.against}'s: {geometric_mean(walls):.3f} of its wall time "
+              f"(rounds: {each}), {geometric_mean(cpus):.3f} of its CPU")  # fmt: skip
         return
     verdict = "met" if quick["wall"] < TARGET_SECONDS else "missed"
     if args.iterations is not None:
