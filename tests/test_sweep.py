@@ -755,3 +755,19 @@ def test_a_sweep_on_a_fresh_clone_continues_from_the_committed_export(tmp_path, 
         assert json.loads(final[f"b-s{seed}/results.json"])["iterations"] == 50
     table = (export / "report" / "tiny.md").read_text()
     assert "| a | 3 |" in table and "| b | 3 |" in table
+
+    # one more configuration, its first seed only (fewer than the export holds of the others,
+    # and than the file's 2): every seed of the others is copied in, so the export keeps them
+    three = write_experiment(tmp_path, '[[configuration]]\nname = "a"\niterations = 100\n\n'
+                             '[[configuration]]\nname = "b"\niterations = 50\n\n'
+                             '[[configuration]]\nname = "c"\niterations = 30\n')  # fmt: skip
+    one = tmp_path / "one"
+    result = run_sweep(three, "--budget", "quick", "--seeds", "1", "--jobs", "1", "--only", "c",
+                       "--out", one, "--from-export", export, cwd=tmp_path)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert f"1 finished now, 0 already finished (6 copied from {export})" in result.stdout
+    assert cli_main(["report", str(one), "--export", str(export)]) == 0
+    grown = _tree(export)
+    for name in [f"{c}-s{seed}/results.json" for c in "ab" for seed in range(3)]:
+        assert grown[name] == final[name]
+    assert "c-s0/results.json" in grown and "c-s1/results.json" not in grown

@@ -747,6 +747,17 @@ def changed_settings(plan: SweepPlan, spec: RunSpec, run_dir: Path) -> list[str]
     ]
 
 
+def exported_seeds(export_dir: str | Path, experiment: Experiment) -> int:
+    """How many seeds, from the experiment's first, cover every run of an export's manifest (0
+    for none, or a manifest that cannot be read: :func:`import_finished` says why)."""
+    try:
+        records = json.loads((Path(export_dir) / MANIFEST).read_text()).get("runs", {})
+        last = max((int(record["seed"]) for record in records.values()), default=None)
+    except (OSError, ValueError, AttributeError, KeyError, TypeError):
+        return 0
+    return 0 if last is None else max(0, last - experiment.seeds[0] + 1)
+
+
 def import_finished(plan: SweepPlan, export_dir: str | Path) -> dict[str, dict]:
     """Copy the finished runs of an export (``sb3-sigma report --export``, e.g. the committed
     ``experiments/results/table9.1``) into the sweep folder, so that a sweep continued from a
@@ -1311,14 +1322,20 @@ def main(args: argparse.Namespace) -> int:
     out = args.out or str(Path("sweeps") / f"{experiment.name}-{args.budget}")
     overrides = parse_assignments(args.assignments)
 
-    def planned(names: list[str] | None) -> SweepPlan:
+    def planned(names: list[str] | None, seeds: int | None) -> SweepPlan:
         return plan_sweep(
-            experiment, out, args.budget, args.seeds, overrides, names, args.seeds_per_process
+            experiment, out, args.budget, seeds, overrides, names, args.seeds_per_process
         )
 
-    plan = planned(only)
-    # with --only, --from-export still copies every configuration's runs
-    everything = planned(None) if only and args.from_export is not None else None
+    plan = planned(only, args.seeds)
+    # --from-export copies every run the export holds, of every configuration (with --only too)
+    # and every seed (with fewer --seeds too), so that the next export loses none of them
+    everything = None
+    if args.from_export is not None:
+        held = exported_seeds(args.from_export, experiment)
+        everything = planned(
+            None, held if held > (args.seeds or len(experiment.seeds)) else args.seeds
+        )
     summary = run_sweep(
         plan, args.engine, args.jobs, args.scheduler, from_export=args.from_export,
         export_plan=everything,
