@@ -1,10 +1,10 @@
 """The README's quick start against its target: a printed result in under a minute on one core,
 the great majority of seeds exactly optimal (issue 11; not a test).
 
-    python benchmarks/quickstart.py                  # the quick start and its baseline (~5 min)
-    python benchmarks/quickstart.py --no-baseline    # the quick start alone (~2 min)
+    python benchmarks/quickstart.py                  # the quick start and its baseline (~3 min)
+    python benchmarks/quickstart.py --no-baseline    # the quick start alone (~1 min)
     python benchmarks/quickstart.py --iterations 500 # a shorter smoke run of both
-    python benchmarks/quickstart.py --against HEAD~3 # this code against an older commit's
+    python benchmarks/quickstart.py --against HEAD~3 # this code against an older commit's (~4 min)
 
 It runs the quick start's training command, ``train.py --preset fast-oh-expected-5k --seeds 0-7``,
 in a child process with one torch thread, and in the same run the command it replaced
