@@ -25,7 +25,7 @@ with the cores swapped and prints the geometric mean of the rounds' ratios.
 The machine's speed is measured too, before and after the runs (:func:`reference_seconds`): a
 fixed pure-Python loop and small torch products. On the development machine (2 cores of an AMD
 EPYC) each takes about 0.25 s at full speed; at times its host slows it to half its speed or less
-(up to 0.6 and 1.2 s), with no CPU time reported stolen, and every workload, the quick start
+(up to about 0.6 s each), with no CPU time reported stolen, and every workload, the quick start
 included, then takes about twice as long.
 """
 
@@ -110,7 +110,7 @@ def reference_seconds() -> tuple[float, float]:
     """The machine's speed at this moment: the best of three timings of a fixed pure-Python loop
     and of 10,000 small batched matrix products on one torch thread (8 x [32, 64] @ [64, 64], a
     learner's hidden layer in the quick start). On the development machine at full speed they
-    take about 0.25 s each; while its host slows it, up to 0.6 and 1.2 s."""
+    take about 0.25 s each; while its host slows it, up to about 0.6 s each."""
     import torch as th
 
     threads = th.get_num_threads()
