@@ -747,13 +747,27 @@ def changed_settings(plan: SweepPlan, spec: RunSpec, run_dir: Path) -> list[str]
     ]
 
 
+def export_records(export: Path) -> dict[str, dict]:
+    """The run records of an export's manifest, by run name.
+
+    :raises SweepError: it has no readable manifest.
+    """
+    try:
+        return json.loads((export / MANIFEST).read_text()).get("runs", {})
+    except (OSError, json.JSONDecodeError, AttributeError):
+        raise SweepError(
+            f"--from-export {export} has no readable {MANIFEST}; give a folder written by "
+            "sb3-sigma report --export"
+        ) from None
+
+
 def exported_seeds(export_dir: str | Path, experiment: Experiment) -> int:
     """How many seeds, from the experiment's first, cover every run of an export's manifest (0
     for none, or a manifest that cannot be read: :func:`import_finished` says why)."""
     try:
-        records = json.loads((Path(export_dir) / MANIFEST).read_text()).get("runs", {})
+        records = export_records(Path(export_dir))
         last = max((int(record["seed"]) for record in records.values()), default=None)
-    except (OSError, ValueError, AttributeError, KeyError, TypeError):
+    except (SweepError, ValueError, AttributeError, KeyError, TypeError):
         return 0
     return 0 if last is None else max(0, last - experiment.seeds[0] + 1)
 
@@ -773,13 +787,7 @@ def import_finished(plan: SweepPlan, export_dir: str | Path) -> dict[str, dict]:
         in the export that the sweep folder has started too.
     """
     export = Path(export_dir)
-    try:
-        records = json.loads((export / MANIFEST).read_text()).get("runs", {})
-    except (OSError, json.JSONDecodeError, AttributeError):
-        raise SweepError(
-            f"--from-export {export} has no readable {MANIFEST}; give a folder written by "
-            "sb3-sigma report --export"
-        ) from None
+    records = export_records(export)
     finished = [s for s in plan.runs if RunFolder(export / s.name).results.is_file()]
     for spec in finished:
         changed = changed_settings(plan, spec, export / spec.name)
