@@ -32,7 +32,6 @@ included, then takes about twice as long.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import re
 import subprocess
@@ -40,6 +39,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from statistics import geometric_mean
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_SECONDS = 60.0
@@ -127,10 +127,6 @@ def reference_seconds() -> tuple[float, float]:
         products.append(time.perf_counter() - start)
     th.set_num_threads(threads)
     return min(loop), min(products)
-
-
-def geometric_mean(values: list[float]) -> float:
-    return math.exp(sum(math.log(value) for value in values) / len(values))
 
 
 def wait_all(children: list[Child]) -> list[dict]:
