@@ -1,15 +1,15 @@
 """The README's quick start against its target: a printed result in under a minute on one core,
 the great majority of seeds exactly optimal (issue 11; not a test).
 
-    python benchmarks/quickstart.py                  # the quick start and its baseline (~3 min)
-    python benchmarks/quickstart.py --no-baseline    # the quick start alone (~1 min)
+    python benchmarks/quickstart.py                  # the quick start and its baseline (~2 min)
+    python benchmarks/quickstart.py --no-baseline    # the quick start alone (~half a minute)
     python benchmarks/quickstart.py --iterations 500 # a shorter smoke run of both
     python benchmarks/quickstart.py --against HEAD~3 # this code against an older commit's (~4 min)
 
-It runs the quick start's training command, ``train.py --preset fast-oh-expected-5k --seeds 0-7``,
-in a child process with one torch thread, and in the same run the command it replaced
-(``--preset fast-oh-expected``, the same settings for twice the iterations) as the baseline, each
-into a temporary folder. It prints for each the wall and CPU seconds (the import and every
+It runs the quick start's training command, ``train.py --preset quick --seeds 0-7``, in a child
+process with one torch thread, and in the same run the command it replaced
+(``--preset fast-oh-expected-5k``, 5,000 iterations of other settings) as the baseline, each into
+a temporary folder. It prints for each the wall and CPU seconds (the import and every
 evaluation included, as a user sees it), the seeds optimal at the end and by their best models,
 the peak resident memory, then the ratios: the quick start's time over the 60-second target and
 over the baseline's. The machines are noisy (their speed drifts by a quarter within a day), so
@@ -43,8 +43,8 @@ from statistics import geometric_mean
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_SECONDS = 60.0
-QUICK_START = "fast-oh-expected-5k"
-BASELINE = "fast-oh-expected"
+QUICK_START = "quick"
+BASELINE = "fast-oh-expected-5k"
 SEEDS = "0-7"
 SUMMARY = re.compile(r"(\d+) seeds, (\d+) optimal \((\d+) by their best models\)")
 

@@ -1,17 +1,19 @@
 """Real learning: a fixed seed of sigma-delta-DQN finds the exact Dec-Tiger h=3 optimum.
 
-Three short budgets, none the thesis's: an older hand-made one (fewer iterations, a larger step
+Four short budgets, none the thesis's: an older hand-made one (fewer iterations, a larger step
 size and rewards scaled by 0.02, dense first layers over the AOH statistic), the tuned
-``fast-oh`` preset, and ``fast-oh-expected-5k`` (the first 5,000 of ``fast-oh-expected``'s
-10,000 iterations, with expected rewards) of the README's quick start; each runs in half a
-minute to over a minute. (``fast``, over the AOH statistic, ends optimal for seed 9 too, but its
-two minutes repeat what the first test covers.)
+``fast-oh`` preset, ``fast-oh-expected-5k`` (the first 5,000 of ``fast-oh-expected``'s 10,000
+iterations, with expected rewards; the quick start's until 2026-12-22) and ``quick``, the
+README's quick start (2,500 iterations); each runs in a quarter of a minute to over a minute.
+(``fast``, over the AOH statistic, ends optimal for seed 9 too, but its two minutes repeat what
+the first test covers.)
 Few seeds reach the optimum at these budgets, and which ones depends on float rounding: the seeds
 here were screened with the package's reproducible MKL setting (``sb3_sigma/__init__.py``),
 seeds 0-19 at the older budget (only 8 and 12 reach it; dense first layers,
 ``sparse_inputs="off"``), 0-11 of ``fast`` (4, 8 and 9 end optimal) and of ``fast-oh`` (0, 1, 6,
-9 and 10), and 0-49 of ``fast-oh-expected-5k`` (all but 1 and 6). Before that setting, on another
-machine, the seeds that did were others (0 and 3).
+9 and 10), 0-49 of ``fast-oh-expected-5k`` (all but 1 and 6) and of ``quick`` (all but 5, 15,
+29, 38 and 45). Before that setting, on another machine, the seeds that did were others (0 and
+3).
 """
 
 import pytest
@@ -40,12 +42,13 @@ def test_sigma_delta_dqn_reaches_the_exact_optimum(tmp_path):
     ("preset", "seed"),
     [
         ("fast-oh", 9),  # its inputs are narrow, its first layers dense
-        ("fast-oh-expected-5k", 0),  # the README's quick start (seeds 0-7 but 1 and 6 end optimal)
+        ("fast-oh-expected-5k", 0),  # the quick start's until 2026-12-22 (0-7 but 1 and 6)
+        ("quick", 0),  # the README's quick start (seeds 0-7 but 5 end optimal)
     ],
 )
 def test_a_tuned_preset_reaches_the_exact_optimum(tmp_path, preset, seed):
     """``train.py --preset PRESET`` on one seed: the same numbers alone as in the batch of seeds
-    it was screened in (0-11; the quick start's 0-49), where it ends optimal."""
+    it was screened in (0-11; the quick starts' 0-49), where it ends optimal."""
     from sb3_sigma.learning.presets import load_preset
 
     settings = load_preset(preset).settings
