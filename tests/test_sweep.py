@@ -114,7 +114,8 @@ def test_the_presets_experiment_plans_each_preset_unchanged(tmp_path):
     h4_budget = {"hidden_sizes", "iterations", "eval_interval"}
     own = {"fast-dectiger-h4-oh": {*h4_budget, "statistic"},
            "fast-oh-3problems-dectiger-h4": h4_budget,
-           "fast-oh-expected-dectiger-h4": h4_budget}  # fmt: skip
+           "fast-oh-expected-dectiger-h4": h4_budget,
+           "quick-dectiger-h4": h4_budget}  # fmt: skip
     for c in experiment.configurations:
         name = max((p for p in available() if c.name.startswith(f"{p}-")), key=len)
         config = plan.configs[f"{c.name}-s0"].validate()
