@@ -406,6 +406,41 @@ def test_interrupted_study_resumes_and_writes_a_preset_train_py_runs(tmp_path):
     assert len(load(out).trials) == len(study.trials)
 
 
+ASK_MANY = """
+import sys, time
+import optuna
+from sb3_sigma.experiments.tune import make_storage, quiet_optuna
+quiet_optuna()
+study = optuna.load_study(study_name="race", storage=make_storage(sys.argv[1]))
+while time.time() < float(sys.argv[2]):
+    pass
+print(" ".join(str(study.ask().number) for _ in range(int(sys.argv[3]))))
+"""
+
+
+def test_workers_asking_at_once_never_get_the_same_waiting_trial(tmp_path):
+    """Two processes that ask the tune's SQLite storage for trials at the same moment each get
+    other enqueued trials (before ``BEGIN IMMEDIATE`` two ``--jobs`` workers could both take
+    one: 19 trials taken twice in 5 runs of this test's 2 x 40 asks)."""
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    study = optuna.create_study(study_name="race", storage=url)
+    for x in range(40):
+        study.enqueue_trial({"x": x})
+    start = time.time() + 4  # both have imported and opened the study by then
+    askers = [
+        subprocess.Popen([sys.executable, "-c", ASK_MANY, url, str(start), "40"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for _ in range(2)
+    ]  # fmt: skip
+    taken = []
+    for asker in askers:
+        stdout, stderr = asker.communicate(timeout=120)
+        assert asker.returncode == 0, stderr
+        taken.append([int(number) for number in stdout.split()])
+    assert not set(taken[0]) & set(taken[1])
+    assert sorted(taken[0] + taken[1]) == list(range(80))  # 40 enqueued, then 40 new ones
+
+
 def test_jobs_workers_share_the_study_and_sigint_stops_a_background_tune(tmp_path):
     """``--jobs 2`` started as a shell script's background job (SIGINT ignored): SIGINT to the
     tune stops both workers' trials as Ctrl-C does, and a rerun finishes the study. The parent

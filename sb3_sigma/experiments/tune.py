@@ -661,10 +661,15 @@ def quiet_optuna() -> None:
 
 def make_storage(url: str) -> optuna.storages.RDBStorage:
     """An RDB storage with Optuna's heartbeat: a trial whose worker was killed is failed once
-    it is stale and retried with the same parameters (at most :data:`MAX_RETRY` times)."""
+    it is stale and retried with the same parameters (at most :data:`MAX_RETRY` times).
+
+    An SQLite storage begins every transaction with ``BEGIN IMMEDIATE`` (:func:`_serialize`).
+    """
     import optuna
 
-    engine = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else None
+    sqlite = url.startswith("sqlite")
+    # pysqlite's own implicit BEGIN is turned off, so that _serialize's BEGIN IMMEDIATE is the one
+    engine = {"connect_args": {"timeout": 60, "isolation_level": None}} if sqlite else None
     with warnings.catch_warnings():  # the heartbeat is "experimental" since Optuna 2.8
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         try:
@@ -675,10 +680,29 @@ def make_storage(url: str) -> optuna.storages.RDBStorage:
             from optuna.storages import RetryFailedTrialCallback
 
             callback = {"failed_trial_callback": RetryFailedTrialCallback(max_retry=MAX_RETRY)}
-        return optuna.storages.RDBStorage(
+        storage = optuna.storages.RDBStorage(
             url, engine_kwargs=engine, heartbeat_interval=HEARTBEAT_SECONDS,
             grace_period=GRACE_SECONDS, **callback,
         )  # fmt: skip
+    if sqlite:
+        _serialize(storage.engine)
+    return storage
+
+
+def _serialize(engine: Any) -> None:
+    """Begin each transaction of ``engine`` (SQLite) with ``BEGIN IMMEDIATE``: it takes the
+    database's write lock first, so that a read and the write that depends on it are atomic.
+
+    Optuna hands a waiting (enqueued) trial to a worker by reading that it is waiting and then
+    marking it running, with ``SELECT ... FOR UPDATE``, which SQLite ignores: two ``--jobs``
+    workers that asked at the same moment both got the trial (a retried trial of a resumed tune,
+    say), and the second one's run folder already existed. Other workers now wait for the lock
+    (up to the connection's 60 s timeout).
+    """
+    import sqlalchemy
+
+    sqlalchemy.event.listen(engine, "begin", lambda connection: connection.exec_driver_sql(
+        "BEGIN IMMEDIATE"))  # fmt: skip
 
 
 def make_sampler(
