@@ -412,8 +412,7 @@ import optuna
 from sb3_sigma.experiments.tune import make_storage, quiet_optuna
 quiet_optuna()
 study = optuna.load_study(study_name="race", storage=make_storage(sys.argv[1]))
-while time.time() < float(sys.argv[2]):
-    pass
+time.sleep(max(float(sys.argv[2]) - time.time(), 0.0))
 print(" ".join(str(study.ask().number) for _ in range(int(sys.argv[3]))))
 """
 
