@@ -88,7 +88,8 @@ def test_budget_and_managed_settings_come_from_the_schema():
         "iterations", "learning_rate", "batch_size", "buffer_size", "learning_starts",
         "target_update_interval", "epsilon", "gamma", "loss", "max_grad_norm", "reward_scale",
         "eval_interval", "eval_episodes", "final_eval_episodes", "exploration_initial_eps",
-        "exploration_fraction", "optimizer", "rmsprop_alpha", "weight_init", "gradient_steps",
+        "exploration_fraction", "optimizer", "rmsprop_alpha", "rmsprop_eps", "weight_init",
+        "empty_history_input", "gradient_steps",
         "tau", "double_dqn", "learning_rate_final", "expected_rewards", "restarts",
     }  # fmt: skip
     assert set(MANAGED_KEYS) == {"seed", "log_dir", "name", "torch_threads", "progress"}

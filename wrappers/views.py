@@ -48,6 +48,8 @@ class AgentTimestepView(gym.Env):
     :param sees_rules: the input includes the current rules of agents 0..i-1 (sigma-delta-DQN).
     :param statistic: ``"aoh"``: sigma over (state, joint AOH) (Eq. 3.1.15); ``"oh"``: over
         (state, joint observation history) (Eq. 3.1.17), for deterministic rules only.
+    :param empty_history_input: the constant that an empty input (i-DQN at t = 0) is replaced
+        by, see :data:`~sb3_sigma.core.inputs.EMPTY_HISTORY_INPUTS`.
     """
 
     metadata = {"render_modes": []}
@@ -61,13 +63,15 @@ class AgentTimestepView(gym.Env):
         sees_sigma: bool = False,
         sees_rules: bool = False,
         statistic: str = "aoh",
+        empty_history_input: str = "one",
     ) -> None:
         if not 0 <= t < horizon or not 0 <= agent < problem.n_agents:
             raise ValueError(f"no view for agent {agent} at t={t} with horizon {horizon}")
         self.problem, self.horizon, self.agent, self.t = problem, horizon, agent, t
         self.sees_sigma, self.sees_rules, self.statistic = sees_sigma, sees_rules, statistic
+        self.empty_history_input = empty_history_input
         self.layout: InputLayout = input_layout(
-            problem, agent, t, sees_sigma, sees_rules, statistic
+            problem, agent, t, sees_sigma, sees_rules, statistic, empty_history_input
         )
         shape = (self.layout.input_size,)
         self.observation_space = spaces.Box(0.0, 1.0, shape=shape, dtype=np.float32)
@@ -108,7 +112,7 @@ class AgentTimestepView(gym.Env):
         if self._successor_view is None:
             self._successor_view = AgentTimestepView(
                 self.problem, self.horizon, self.agent, self.t + 1,
-                self.sees_sigma, self.sees_rules, self.statistic,
+                self.sees_sigma, self.sees_rules, self.statistic, self.empty_history_input,
             )  # fmt: skip
         return self._successor_view
 

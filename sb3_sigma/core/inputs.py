@@ -6,9 +6,13 @@ The input of agent i at timestep t is the concatenation (SPEC section 2, thesis 
 
 :class:`InputLayout` says where each part lies. The planner reads it to compute the Q-values of
 all histories at once, the replay memory to write minibatches straight into place, and the
-Gymnasium view to build one observation. When the vector would be empty (i-DQN at t = 0, where
-the history is empty) it is one constant 1, so that the t = 0 learner still learns Q^i_0(a)
-through its bias.
+Gymnasium view to build one observation.
+
+The vector is empty only for i-DQN at t = 0, where the history is empty; the thesis does not say
+how that learner is fed (:data:`EMPTY_HISTORY_INPUTS`). It gets one constant input: ``one``
+(Q^i_0(a) = w_a + b_a) or ``zero`` (Q^i_0(a) = b_a, its bias alone; the weight's gradient is 0),
+or ``one-tied``, a constant 1 whose weights start at zero. Sigma learners see sigma_0 = b0 at
+t = 0, never an empty input.
 """
 
 from __future__ import annotations
@@ -21,6 +25,10 @@ import numpy as np
 from .histories import aoh_encoding, n_aoh, n_joint_aoh, n_joint_oh
 from .problem import DecPOMDP
 
+#: How an empty input (i-DQN at t = 0) is fed: a constant 1, a constant 0, or a constant 1 whose
+#: first-layer weights start at zero (see the module docstring).
+EMPTY_HISTORY_INPUTS = ("one", "zero", "one-tied")
+
 
 @dataclass(frozen=True, eq=False)
 class InputLayout:
@@ -29,13 +37,16 @@ class InputLayout:
     :param agent: agent index i.
     :param t: timestep.
     :param history_table: the history part of every AOH of agent i at t, float32
-        ``[n_histories, history_width]`` (row k is AOH k; ``[[1]]`` for the constant input).
+        ``[n_histories, history_width]`` (row k is AOH k; ``[[1]]`` or ``[[0]]`` for a
+        constant input).
     :param sigma_size: length of flattened sigma_t, 0 when the learner does not see sigma.
     :param rule_size: length of the flattened rules of agents 0..i-1, 0 when it sees none.
     :param sees_sigma: the learner sees sigma (sigma-DQN, sigma-delta-DQN).
     :param sees_rules: the run's learners see earlier agents' rules (sigma-delta-DQN; agent 0's
         ``rule_size`` is 0 all the same).
     :param statistic: what sigma is over: ``"aoh"`` or ``"oh"`` (see :func:`input_layout`).
+    :param constant_input: the input is one constant (the history is empty and nothing else is
+        seen): ``history_table`` is ``[[1]]`` or ``[[0]]`` (:data:`EMPTY_HISTORY_INPUTS`).
     """
 
     agent: int
@@ -46,6 +57,7 @@ class InputLayout:
     sees_sigma: bool
     sees_rules: bool
     statistic: str = "aoh"
+    constant_input: bool = False
 
     @property
     def n_histories(self) -> int:
@@ -132,7 +144,7 @@ def input_size(
         size += sigma_size(problem, t, statistic)
     if sees_rules:
         size += rules_size(problem, t, agent)
-    return max(size, 1)  # an empty input is one constant 1
+    return max(size, 1)  # an empty input is one constant
 
 
 def rules_size(problem: DecPOMDP, t: int, agent: int) -> int:
@@ -156,15 +168,26 @@ def input_layout(
     sees_sigma: bool = False,
     sees_rules: bool = False,
     statistic: str = "aoh",
+    empty_history_input: str = "one",
 ) -> InputLayout:
     """The layout of learner (agent, t)'s input.
 
     :param statistic: ``"aoh"``: sigma over (state, joint AOH) (Eq. 3.1.15); ``"oh"``: over
         (state, joint observation history) (Eq. 3.1.17).
+    :param empty_history_input: the constant an empty input is replaced by, one of
+        :data:`EMPTY_HISTORY_INPUTS` (``zero``: 0, else 1).
     """
+    if empty_history_input not in EMPTY_HISTORY_INPUTS:
+        raise ValueError(
+            f"empty_history_input must be one of {', '.join(EMPTY_HISTORY_INPUTS)}, "
+            f"got {empty_history_input!r}"
+        )
     table = aoh_encoding(problem.n_actions[agent], problem.n_observations[agent], t)
     sigma = sigma_size(problem, t, statistic) if sees_sigma else 0
     rules = rules_size(problem, t, agent) if sees_rules else 0
-    if table.shape[1] + sigma + rules == 0:
-        table = np.ones((1, 1), dtype=np.float32)
-    return InputLayout(agent, t, table, sigma, rules, sees_sigma, sees_rules, statistic)
+    constant = table.shape[1] + sigma + rules == 0
+    if constant:
+        table = np.full((1, 1), 0.0 if empty_history_input == "zero" else 1.0, dtype=np.float32)
+    return InputLayout(
+        agent, t, table, sigma, rules, sees_sigma, sees_rules, statistic, constant
+    )

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..core.inputs import EMPTY_HISTORY_INPUTS
 from ..errors import ConfigError
 from .exploration import STRATEGIES
 
@@ -35,6 +36,8 @@ LOSSES = {"mse": "mse_loss", "huber": "smooth_l1_loss"}
 OPTIMIZERS = {"rmsprop": "RMSprop", "adam": "Adam"}
 #: The networks' initialisations: torch's ``nn.Linear`` and Keras's ``Dense`` (Glorot, zero bias).
 WEIGHT_INITS = ("torch", "glorot")
+#: torch's RMSprop ``eps``, the default of ``--rmsprop-eps``.
+DEFAULT_RMSPROP_EPS = 1e-8
 
 #: Strategies whose decision rules are deterministic (the only ones the OH statistic allows).
 DETERMINISTIC_EXPLORATIONS = ("individual-rules", "joint-rules", "sequenced")
@@ -164,10 +167,21 @@ class RunConfig:
     rmsprop_alpha: float = _setting(0.99, "smoothing constant of RMSprop's squared-gradient "
                                     "average (torch's alpha, 0.99; Keras and TensorFlow use 0.9)",
                                     "float", above=0.0, below=1.0, budget=True)  # fmt: skip
+    rmsprop_eps: float = _setting(DEFAULT_RMSPROP_EPS, "term added to RMSprop's denominator "
+                                  "sqrt(v) + eps (torch's eps, 1e-8; Keras uses 1e-7)", "float",
+                                  above=0.0, budget=True)  # fmt: skip
     weight_init: str = _setting("torch", "initial weights: torch's nn.Linear (kaiming-uniform "
                                 "weights and biases) or Keras's Dense (glorot: Glorot-uniform "
                                 "weights, zero biases)", "str", choices=WEIGHT_INITS,
                                 budget=True)  # fmt: skip
+    empty_history_input: str = _setting(
+        "one", "input of the i-DQN learners at t = 0, whose history is empty (the thesis leaves "
+        "it open): one, a constant 1 (Q(a) = w_a + b_a); zero, a constant 0 (Q(a) = b_a, the "
+        "bias alone); one-tied, a constant 1 whose weights start at 0. With --weight-init "
+        "glorot (zero biases) zero and one-tied start with every action tied. Sigma learners "
+        "see sigma_0 at t = 0 and are unaffected", "str", choices=EMPTY_HISTORY_INPUTS,
+        budget=True,
+    )  # fmt: skip
     gradient_steps: int = _setting(1, "gradient steps of every learner per iteration (SB3's)",
                                    "int", minimum=1, budget=True)  # fmt: skip
     tau: float = _setting(1.0, "target update coefficient (SB3's): 1 copies the online network "
@@ -247,11 +261,12 @@ class RunConfig:
             )
         if self.device != "cpu" and not re.fullmatch(r"cuda(:\d+)?", self.device):
             raise ConfigError(f"--device {self.device!r} is not cpu, cuda or cuda:N")
-        if self.optimizer != "rmsprop" and self.rmsprop_alpha != DEFAULTS.rmsprop_alpha:
-            raise ConfigError(
-                f"--rmsprop-alpha only applies to --optimizer rmsprop, not {self.optimizer}: "
-                "drop it or use --optimizer rmsprop"
-            )
+        for name in ("rmsprop_alpha", "rmsprop_eps"):
+            if self.optimizer != "rmsprop" and getattr(self, name) != getattr(DEFAULTS, name):
+                raise ConfigError(
+                    f"{flag(name)} only applies to --optimizer rmsprop, not {self.optimizer}: "
+                    "drop it or use --optimizer rmsprop"
+                )
         if self.learning_rate_final is not None and self.force_policy is not None:
             raise ConfigError(
                 "--learning-rate-final cannot be used with --force-policy (seeds leave their "

@@ -19,7 +19,7 @@ from ..core.inputs import InputLayout
 from ..core.problem import DecPOMDP
 from ..core.problems import load_problem
 from ..errors import RunError
-from .config import OPTIMIZERS, RunConfig
+from .config import DEFAULT_RMSPROP_EPS, OPTIMIZERS, RunConfig
 from .dqn import NextStepDQN, link_successors
 from .footprint import check_evaluation_size
 from .planning import greedy_policy
@@ -39,6 +39,7 @@ def build_views(problem: DecPOMDP, config: RunConfig) -> list[list[AgentTimestep
                 config.uses_sigma,
                 config.uses_rules,
                 config.statistic,
+                config.empty_history_input,
             )  # fmt: skip
             for t in range(config.horizon)
         ]
@@ -62,7 +63,11 @@ def new_memory(problem: DecPOMDP, config: RunConfig, layouts, n_seeds: int = 1) 
 
 def optimizer_kwargs(config: RunConfig) -> dict:
     """The keyword arguments of every network's optimizer (SB3's ``optimizer_kwargs``)."""
-    return {"alpha": config.rmsprop_alpha} if config.optimizer == "rmsprop" else {}
+    if config.optimizer != "rmsprop":
+        return {}
+    if config.rmsprop_eps == DEFAULT_RMSPROP_EPS:  # torch's own: the kwargs of earlier runs
+        return {"alpha": config.rmsprop_alpha}
+    return {"alpha": config.rmsprop_alpha, "eps": config.rmsprop_eps}
 
 
 def learning_rate(config: RunConfig) -> float | LinearSchedule:
@@ -128,8 +133,20 @@ def build_learners(
                 )  # fmt: skip
             )
         learners.append(row)
+    if config.empty_history_input == "one-tied":
+        for i, chain in enumerate(views):
+            if chain[0].layout.constant_input:
+                zero_first_weights(learners[i][0])
     link_successors(learners)
     return learners
+
+
+def zero_first_weights(learner: NextStepDQN) -> None:
+    """Set the first-layer weights of every seed's online and target network to zero (the
+    ``one-tied`` start of a constant-input learner), leaving its biases as drawn."""
+    with th.no_grad():
+        for network in (learner.policy.q_net, learner.policy.q_net_target):
+            network.layers[0].weight.zero_()
 
 
 def load_learners(
