@@ -1,5 +1,5 @@
 """The README's quick start against its target: a printed result in under a minute on one core,
-the great majority of seeds exactly optimal (issue 11; not a test).
+the great majority of seeds exactly optimal (not a test).
 
     python benchmarks/quickstart.py                  # the quick start and its baseline (~2 min)
     python benchmarks/quickstart.py --no-baseline    # the quick start alone (~half a minute)
@@ -23,10 +23,9 @@ too (by 5 % in one run of the same code on both), so ``--rounds`` (default 2) ru
 with the cores swapped and prints the geometric mean of the rounds' ratios.
 
 The machine's speed is measured too, before and after the runs (:func:`reference_seconds`): a
-fixed pure-Python loop and small torch products. On the development machine (2 cores of an AMD
-EPYC) each takes about 0.25 s at full speed; at times its host slows it to half its speed or less
-(up to about 0.6 s each), with no CPU time reported stolen, and every workload, the quick start
-included, then takes about twice as long.
+fixed pure-Python loop and small torch products. On 2 cores of an AMD EPYC each takes about
+0.25 s at full speed; a virtual machine whose host slows it (up to about 0.6 s each, with no CPU
+time reported stolen) takes about twice as long for every workload, the quick start included.
 """
 
 from __future__ import annotations
@@ -109,8 +108,8 @@ class Child:
 def reference_seconds() -> tuple[float, float]:
     """The machine's speed at this moment: the best of three timings of a fixed pure-Python loop
     and of 10,000 small batched matrix products on one torch thread (8 x [32, 64] @ [64, 64], a
-    learner's hidden layer in the quick start). On the development machine at full speed they
-    take about 0.25 s each; while its host slows it, up to about 0.6 s each."""
+    learner's hidden layer in the quick start). On 2 cores of an AMD EPYC at full speed they
+    take about 0.25 s each; on a slowed virtual machine up to about 0.6 s each."""
     import torch as th
 
     threads = th.get_num_threads()

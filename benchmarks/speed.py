@@ -2,7 +2,7 @@
 
     python benchmarks/speed.py            # thesis size: memory 20,000 per learner (about 40 min)
     python benchmarks/speed.py --quick    # memory 500, a few hundred iterations (under 3 min)
-    python benchmarks/speed.py --seeds 1,10,50   # K seeds per process (issue 9, about 15 min)
+    python benchmarks/speed.py --seeds 1,10,50   # K seeds per process (about 15 min)
 
 Every configuration runs in its own process (so its peak resident memory is its own): it trains
 Dec-Tiger with the thesis's settings (small net unless stated, batch 50, learning starts 5,000,
@@ -14,12 +14,12 @@ the peak resident memory and the bytes held by the replay memory, then the targe
 figures come from the same run on the same machine, so compare them with each other; the thesis
 column is their machine.
 
-With ``--seeds``, every configuration of issue 9 runs once per K (each in its own process): it
-trains K seeds at once until learning starts (5,000 episodes), then times ``--measure`` more
-iterations. It reports ms per seed-iteration, the speed-up over K = 1 measured in the same run,
-the peak resident memory, and the shares of an iteration (planning, simulation, memory, minibatch
-building, gradient steps, and the evaluation every 1,000 iterations, timed once and spread over
-them), then the targets.
+With ``--seeds``, every configuration of the seed-batching targets runs once per K (each in its
+own process): it trains K seeds at once until learning starts (5,000 episodes), then times
+``--measure`` more iterations. It reports ms per seed-iteration, the speed-up over K = 1 measured
+in the same run, the peak resident memory, and the shares of an iteration (planning, simulation,
+memory, minibatch building, gradient steps, and the evaluation every 1,000 iterations, timed once
+and spread over them), then the targets.
 """
 
 from __future__ import annotations
@@ -120,7 +120,7 @@ def measure(settings: dict, buffer_size: int, learning_starts: int, iterations: 
     }
 
 
-#: The configurations of issue 9's targets (Dec-Tiger h=3) and its ms per seed-iteration
+#: The configurations of the seed-batching targets (Dec-Tiger h=3) and their ms per seed-iteration
 #: target at K = 50; then the memory targets at h=4, K = 10.
 SEEDED = [
     ({"learner": "idqn", "horizon": 3, "exploration": "individual-actions"}, 0.1),
@@ -211,7 +211,7 @@ def print_seed_report(rows: list[dict], args: argparse.Namespace) -> None:
             f"{row['ms_per_seed_iteration']:.3f} | {speedup} | {row['peak_rss_mb']:.0f} | "
             f"{shares} |"
         )
-    print("\nTargets (issue 9):")
+    print("\nTargets (seeds per process):")
     largest = max(args.seeds)
     for settings, target in SEEDED:
         row = next((r for r in rows if r["label"] == label(settings) and r["seeds"] == largest
@@ -300,7 +300,7 @@ def print_report(rows: list[dict], args: argparse.Namespace) -> None:
                 return row
         return None
 
-    print("\nTargets (issue 5):")
+    print("\nTargets (thesis size):")
     idqn3 = find(learner="idqn", horizon=3, exploration="individual-actions")
     sigma3 = find(learner="sigma", horizon=3, exploration="individual-actions")
     if idqn3 and sigma3:
@@ -338,9 +338,7 @@ def main() -> int:
     parser.add_argument("--measure", type=int, default=None, help="timed iterations")
     parser.add_argument("--only", default=None, help="run configurations whose label has this")
     parser.add_argument("--json", dest="json_out", default=None, help="also write rows here")
-    parser.add_argument(
-        "--seeds", default=None, help="K seeds per process to time, e.g. 1,10,50 (issue 9)"
-    )
+    parser.add_argument("--seeds", default=None, help="K seeds per process to time, e.g. 1,10,50")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--child-seeds", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()

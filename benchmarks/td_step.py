@@ -3,8 +3,8 @@
     python benchmarks/td_step.py
 
 One ``NextStepDQN.train`` gradient step (its successor K-seeded too) on fixed minibatches,
-batch 50, 3 actions, one torch thread, for the learner sizes of issue 9: 10 inputs linear, 2,602
-inputs linear, 2,602 -> 100 -> 3. Prints ms per step and per seed.
+batch 50, 3 actions, one torch thread, for the learner sizes of the seed-batching targets: 10
+inputs linear, 2,602 inputs linear, 2,602 -> 100 -> 3. Prints ms per step and per seed.
 
 The 2,602-input learners are timed three ways, on the inputs of Dec-Tiger's t = 2 (a one-hot
 history of width 10, then sigma_2, 2,592 entries) with 32-72 non-zeros per sigma row: ``dense``

@@ -80,7 +80,8 @@ def describe_problem(problem: DecPOMDP) -> list[str]:
 
 
 def size_table(problem: DecPOMDP, horizon: int) -> list[str]:
-    """Per timestep: AOHs and OHs per agent, and the sizes of both sigma variants (SPEC 2, 7)."""
+    """Per timestep: AOHs and OHs per agent, and the sizes of both sigma variants (thesis
+    sections 4.4 and 11.2)."""
     header = ("t", "AOHs per agent", "OHs per agent", "sigma(s, joint AOH)", "sigma(s, joint OH)")
     rows = [header]
     sizes = list(zip(problem.n_actions, problem.n_observations, strict=True))

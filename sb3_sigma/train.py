@@ -4,7 +4,7 @@
 
 (also ``python -m sb3_sigma.train`` and the ``sb3-sigma-train`` console script). The flags are
 generated from :class:`~sb3_sigma.learning.config.RunConfig`; the defaults are the thesis's
-settings (SPEC section 3). Writes ``<log-dir>/<name>/`` (:mod:`sb3_sigma.learning.runs`):
+settings (Table 5.4). Writes ``<log-dir>/<name>/`` (:mod:`sb3_sigma.learning.runs`):
 config.json, command.txt, TensorBoard events (tb/), one SB3 zip per (agent, timestep) (models/),
 checkpoint.pt when --checkpoint-interval is set, and results.json. ``--seeds 0-49`` trains 50
 seeds in one process, each into its own run folder (plus a batch folder holding the batch's

@@ -1,4 +1,4 @@
-"""The four exploration strategies (SPEC section 4)."""
+"""The four exploration strategies (thesis chapters 6 to 9)."""
 
 import numpy as np
 import pytest

@@ -26,7 +26,7 @@ OPTIMUM_H3 = 5.1908125
 
 
 def spec_optimal_oh_policy():
-    """SPEC section 1: listen, listen, then open the door opposite to where the tiger was heard
+    """Thesis section 5.2: listen, listen, then open the door opposite to where the tiger was heard
     twice, otherwise listen. OHs at t=2: (hl,hl), (hl,hr), (hr,hl), (hr,hr)."""
     return [np.array([LI]), np.array([LI, LI]), np.array([OR, LI, LI, OL])]
 

@@ -1,4 +1,4 @@
-"""The seed-batched core (issue 9): every ``*_batch`` function against a loop of its single-seed
+"""The seed-batched core: every ``*_batch`` function against a loop of its single-seed
 function over K seeds, each seed with its own random rules and its own generator.
 
 The AOH statistic and everything simulated must be bitwise equal (the batch only adds a batch axis

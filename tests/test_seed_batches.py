@@ -52,7 +52,7 @@ def trajectory(trainer: Trainer, k: int, iterations: int) -> tuple[list, list, l
     ],
 )
 def test_a_seed_trains_alike_alone_and_inside_a_batch(tmp_path, learner, exploration, horizon, net):
-    """Issue 9's independence test: seed 3 alone and seed 3 inside seeds 0-7 take the same
+    """The independence test: seed 3 alone and seed 3 inside seeds 0-7 take the same
     actions and greedy rules for 500 iterations after learning starts; their losses agree to
     1e-5 relative (bitwise on the dense path; the sparse path's batch-wide choice of a dense
     minibatch, when a seed touches most columns, changes the rounding)."""

@@ -1,10 +1,11 @@
 """The Dec-POMDP as a PettingZoo parallel environment.
 
 :class:`DecPOMDPEnv` plays one episode at a time through the PettingZoo ``ParallelEnv`` API (for
-inspection, debugging and any PettingZoo tooling); it follows the model of SPEC section 1: the
-hidden state starts from ``b0``; at each step the joint action is executed, ``s' ~ T[s, ja, :]``,
-``jo ~ O[ja, s', :]``, every agent receives its own component of ``jo`` and the team reward
-``R[s, ja]``. Many episodes at once are :func:`sb3_sigma.core.simulate.simulate_returns`'s job.
+inspection, debugging and any PettingZoo tooling); it follows the Dec-POMDP model of thesis
+section 2.2.3: the hidden state starts from ``b0``; at each step the joint action is executed,
+``s' ~ T[s, ja, :]``, ``jo ~ O[ja, s', :]``, every agent receives its own component of ``jo``
+and the team reward ``R[s, ja]``. Many episodes at once are
+:func:`sb3_sigma.core.simulate.simulate_returns`'s job.
 
 This is the one core module that imports PettingZoo (and through it Gymnasium, for the
 ``Discrete`` spaces); the rest of the numpy core does not depend on it.

@@ -1,6 +1,6 @@
 """The input of learner Q^i_t as plain data: where each part of the vector lies.
 
-The input of agent i at timestep t is the concatenation (SPEC section 2, thesis chapters 4, 9)
+The input of agent i at timestep t is the concatenation (thesis chapters 4 and 9)
 
     [ one-hot AOH of agent i at t | sigma_t flattened (sigma learners) | rules of agents 0..i-1 ]
 

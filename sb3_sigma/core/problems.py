@@ -11,12 +11,12 @@ from ..errors import ProblemError
 from .dpomdp import read_dpomdp
 from .problem import DecPOMDP
 
-#: Published optimal values of the built-in Dec-Tiger, undiscounted (SPEC section 1).
+#: Published optimal values of the built-in Dec-Tiger, undiscounted.
 DECTIGER_OPTIMUM = {1: -2.0, 2: -4.0, 3: 5.190812, 4: 4.8028, 5: 7.0265}
 
 
 def dectiger(discount: float = 1.0) -> DecPOMDP:
-    """The Dec-Tiger problem (Nair et al. 2003), as in SPEC section 1 and thesis section 5.2."""
+    """The Dec-Tiger problem (Nair et al. 2003), as in thesis section 5.2."""
     listen, n_actions = 0, 3
     states = ["tiger-left", "tiger-right"]
     actions = [["listen", "open-left", "open-right"] for _ in range(2)]

@@ -6,9 +6,9 @@ own ``Generator``: seed k's draws use its generator alone, the same uniforms in 
 the single-seed function given that generator, so a seed's numbers do not depend on which seeds
 share its batch.
 
-The model is that of SPEC section 1: the hidden state starts from ``b0``; at each step the joint
-action is executed, ``s' ~ T[s, ja, :]``, ``jo ~ O[ja, s', :]``, and the team reward is
-``R[s, ja]``.
+The model is the Dec-POMDP of thesis section 2.2.3: the hidden state starts from ``b0``; at each
+step the joint action is executed, ``s' ~ T[s, ja, :]``, ``jo ~ O[ja, s', :]``, and the team
+reward is ``R[s, ja]``.
 """
 
 from __future__ import annotations
@@ -84,9 +84,10 @@ def transition(
     joint_actions: np.ndarray,
     rngs: Sequence[np.random.Generator],
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One step of K episodes, one per seed (SPEC section 1): the team reward ``R[s, ja]``, then
-    ``s' ~ T[s, ja, :]`` and ``jo ~ O[ja, s', :]``, seed k drawing one uniform for each from
-    ``rngs[k]``, in that order (what :class:`~sb3_sigma.core.env.DecPOMDPEnv` draws per step).
+    """One step of K episodes, one per seed (thesis section 2.2.3): the team reward
+    ``R[s, ja]``, then ``s' ~ T[s, ja, :]`` and ``jo ~ O[ja, s', :]``, seed k drawing one uniform
+    for each from ``rngs[k]``, in that order (what :class:`~sb3_sigma.core.env.DecPOMDPEnv` draws
+    per step).
 
     :param states: int ``[K]`` hidden states.
     :param joint_actions: int ``[K]`` joint actions.

@@ -5,7 +5,7 @@ A seed-batched gradient step allocates and frees tens of megabytes of temporarie
 rows, their gradients and RMSprop's square averages on the sparse path). With its default
 settings, glibc's ``malloc`` hands blocks that large back to the kernel when they are freed (they
 are above its mmap threshold, or they leave the top of the heap above its trim threshold), so the
-next step faults every page in again. Measured on the development machine: the 50-seed process
+next step faults every page in again. Measured on 2 cores of an AMD EPYC: the 50-seed process
 of Table 6.1's small sigma-DQN took 40,000 page faults a second and spent a third of its CPU time
 in the kernel; a large-net sparse TD step of 50 seeds took 5,600-6,700 faults. Raising both
 thresholds (``mallopt``) keeps that memory in the process: no faults, and the same numbers (only

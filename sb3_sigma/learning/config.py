@@ -8,7 +8,7 @@ kind, choices and bounds. Everything else is generated from it:
 - the flags a sweep passes to ``train.py`` (:func:`to_arguments`);
 - :meth:`RunConfig.validate`, whose messages name the flags.
 
-Defaults are the thesis's settings (SPEC section 3, Table 5.4, chapter 9).
+Defaults are the thesis's settings (Table 5.4, section 5.3, chapter 9).
 """
 
 from __future__ import annotations
@@ -382,7 +382,7 @@ def field_name(key: str) -> str | None:
 
 
 def is_thesis_budget(config: RunConfig) -> bool:
-    """Whether every budget setting has the thesis's value (SPEC section 3)."""
+    """Whether every budget setting has the thesis's value (Table 5.4)."""
     return all(getattr(config, key) == getattr(DEFAULTS, key) for key in BUDGET_KEYS)
 
 

@@ -1,4 +1,5 @@
-"""The four exploration strategies (SPEC section 4): how greedy actions become decision rules.
+"""The four exploration strategies (thesis chapters 6 to 9): how greedy actions become decision
+rules.
 
 A strategy acts in two stages, both at the start of a trajectory (the thesis's assumption 4, which
 is exact for every strategy here, since nothing a plan depends on changes during an episode):

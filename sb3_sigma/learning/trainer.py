@@ -1,6 +1,6 @@
 """The lockstep trainer: all 2h learners (n agents x h timesteps) trained one episode at a time.
 
-One iteration (SPEC section 3, thesis Alg. 4, DESIGN "the data's path"):
+One iteration (thesis Alg. 4):
 
 1. **Plan.** For t = 0..h-1 and each agent, the decision rule is reconstructed from the agent's
    network in one batched forward pass over all its histories (Alg. 2), shaped by the exploration
