@@ -80,7 +80,8 @@ def test_no_tracked_file_speaks_of_how_the_project_was_made():
 
 def test_the_search_finds_each_pattern_and_allows_the_tests_problem_files(tmp_path):
     samples = [
-        "the targets of iss" + "ue 9", "measured in sess" + "ion 24", "on the develop" + "ment machine",
+        "the targets of iss" + "ue 9", "measured in sess" + "ion 24",
+        "on the develop" + "ment machine",
         "see SP" + "EC section 3", "as DES" + "IGN says", "read ../sh" + "ared/seeds/x.txt",
         "trial 5 I enq" + "ueued",
     ]  # fmt: skip
