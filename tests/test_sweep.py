@@ -684,7 +684,7 @@ def _tree(folder: Path) -> dict[str, bytes]:
 
 
 def test_a_sweep_on_a_fresh_clone_continues_from_the_committed_export(tmp_path, two_sweeps):
-    """Sessions that share only the repository: one exports seeds 0-1; the next, in an empty
+    """Machines that share only the repository: one exports seeds 0-1; the next, in an empty
     sweep folder, copies them in with --from-export, runs seed 2 alone and exports all three."""
     export = tmp_path / "results" / "tiny"
     assert cli_main(["report", str(two_sweeps["batched"]), "--export", str(export)]) == 0
