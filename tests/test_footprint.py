@@ -28,7 +28,7 @@ from sb3_sigma.learning.footprint import (
 
 GB = 10**9
 MB = 10**6
-MIB = 2**20  # the README reports peak RSS in MiB (ru_maxrss / 1024)
+MIB = 2**20  # the benchmarks report peak RSS in MiB (ru_maxrss / 1024)
 
 
 def idqn(**kwargs) -> Config:
@@ -88,7 +88,7 @@ def test_input_sizes(tiger):
     # 36 AOHs * 3 actions.
     assert fp._input(tiger, config, 1, 2) == 10 + 2 * 36**2 + 36 * 3
     assert fp._input(tiger, config, 0, 2) == 10 + 2 * 36**2
-    # sigma-DQN at t = 2 sees 2,602 inputs (README); i-DQN at t = 0 one constant.
+    # sigma-DQN at t = 2 sees 2,602 inputs; i-DQN at t = 0 one constant.
     assert fp._input(tiger, Config(learner="sigma"), 1, 2) == 2_602
     assert fp._input(tiger, idqn(), 0, 0) == 1
     assert fp._input(tiger, Config(statistic="oh"), 0, 3) == 15 + 2 * 8 * 8
@@ -164,7 +164,8 @@ def test_oh_statistic_is_smaller_than_aoh_from_h3(tiger):
 
 # ----------------------------------------------------------------- measured and impossible runs
 def test_the_measured_runs_are_estimated_within_their_peaks(tiger):
-    """Peak RSS measured for thesis-size Dec-Tiger runs (README, memory 20,000, batch 50)."""
+    """Peak RSS measured for thesis-size Dec-Tiger runs (``benchmarks/results``, memory 20,000,
+    batch 50)."""
     measured = [  # (config, peak RSS)
         (idqn(horizon=3), 331 * MIB),
         (sigma_dqn(3), 334 * MIB),
@@ -181,7 +182,7 @@ def test_the_measured_runs_are_estimated_within_their_peaks(tiger):
         estimate = run_footprint(tiger, config).total
         assert 0.9 * peak <= estimate <= 2 * peak, (config, estimate, peak)
         check_memory(run_footprint(tiger, config), 24 * GB, "train.py", "fix")
-    # The README's targets: h = 3 within 1.5 GB, h = 4 within 4 GB, h = 5 with oh within 8 GB.
+    # The memory targets: h = 3 within 1.5 GB, h = 4 within 4 GB, h = 5 with oh within 8 GB.
     assert run_footprint(tiger, Config(horizon=3)).total < 1.5 * GB
     for exploration in ("individual-actions", "individual-rules", "joint-rules"):
         assert run_footprint(tiger, sigma_dqn(4, exploration)).total < 4 * GB

@@ -49,10 +49,11 @@ actions/observations of agent i, ``JA``/``JO`` joint actions/observations,
 The parts are added, as if every part peaked at once, which makes the total somewhat
 conservative. Against the peak RSS of real Dec-Tiger, relay4 and 2generals runs at h = 1 to 5
 (i-DQN, sigma-DQN and sigma-delta-DQN, small and large nets, both statistics, memories of 500
-and 20,000) the estimate is 1.0 to 1.3 times the measured peak; against the README's thesis-size
-runs 1.0 to 1.6 times (the most, 1.6, for sigma-DQN with individual actions at h = 4, whose
-number of distinct sigma rows is a guess, see :data:`DISTINCT_FRACTION`); ``evaluate.py`` 1.0 to
-1.1 times; ``sb3-sigma solve`` 1.3 to 1.7 times.
+and 20,000) the estimate is 1.0 to 1.3 times the measured peak; against the thesis-size
+benchmark runs (``benchmarks/results``) 1.0 to 1.6 times (the most, 1.6, for sigma-DQN with
+individual actions at h = 4, whose number of distinct sigma rows is a guess, see
+:data:`DISTINCT_FRACTION`); ``evaluate.py`` 1.0 to 1.1 times; ``sb3-sigma solve`` 1.3 to 1.7
+times.
 """
 
 from __future__ import annotations
