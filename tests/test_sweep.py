@@ -19,13 +19,13 @@ from sb3_sigma.experiments.experiment import load_experiment, parse_assignments
 from sb3_sigma.experiments.sweep import (
     Progress,
     Running,
-    _progress_counts,
     check_consistent,
     execute_batch,
     lock_path,
     plan_batches,
     plan_sweep,
 )
+from sb3_sigma.experiments.sweep.progress import _progress_counts
 from sb3_sigma.learning.config import to_arguments
 from sb3_sigma.learning.runs import RunFolder
 
@@ -502,7 +502,7 @@ def test_dask_sweep_runs_on_a_local_scheduler(tmp_path):
 
 def test_dask_sweep_reports_an_unreachable_scheduler(tmp_path, capsys, monkeypatch):
     pytest.importorskip("distributed")
-    monkeypatch.setattr("sb3_sigma.experiments.sweep.DASK_CONNECT_TIMEOUT", "1s")
+    monkeypatch.setattr("sb3_sigma.experiments.sweep.executors.DASK_CONNECT_TIMEOUT", "1s")
     experiment = write_experiment(tmp_path, '[[configuration]]\nname = "a"\n', seeds=1)
     with pytest.raises(SystemExit) as exit_info:
         cli_main(["sweep", str(experiment), "--engine", "dask", "--scheduler",
