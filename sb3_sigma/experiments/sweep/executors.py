@@ -50,6 +50,7 @@ class Executor(ABC):
     def __init__(self) -> None:
         self._futures: dict[Any, BatchSpec] = {}
         self._waiting: set[Any] = set()
+        self._ended: set[str] = set()
 
     def __enter__(self) -> Executor:
         return self
@@ -70,8 +71,8 @@ class Executor(ABC):
         """The outcomes of a finished future, one per run of ``batch.runs``."""
 
     @abstractmethod
-    def started(self) -> list[tuple[BatchSpec, float]]:
-        """The batches that began executing since the last call, each once, and when."""
+    def _began(self) -> list[tuple[BatchSpec, float]]:
+        """The batches seen to begin executing since the last call, each once, and when."""
 
     @abstractmethod
     def stop(self) -> list[tuple[BatchSpec, list[RunOutcome] | None]]:
@@ -88,6 +89,12 @@ class Executor(ABC):
             self._futures[future] = batch
             self._waiting.add(future)
 
+    def started(self) -> list[tuple[BatchSpec, float]]:
+        """The batches that began executing since the last call, and when: each once, and never
+        one that :meth:`finished` has returned (it may have begun and ended between two polls).
+        """
+        return [(batch, when) for batch, when in self._began() if batch.name not in self._ended]
+
     def finished(self) -> list[tuple[BatchSpec, list[RunOutcome]]]:
         """The batches that ended since the last call, with their outcomes.
 
@@ -96,7 +103,9 @@ class Executor(ABC):
         ended = []
         for future in [f for f in self._waiting if f.done()]:
             self._waiting.discard(future)
-            ended.append((self._futures[future], self._outcomes(future, self._futures[future])))
+            batch = self._futures[future]
+            self._ended.add(batch.name)
+            ended.append((batch, self._outcomes(future, batch)))
         return ended
 
 
@@ -133,7 +142,7 @@ class LocalExecutor(Executor):
     def _outcomes(self, future: Any, batch: BatchSpec) -> list[RunOutcome]:
         return future.result()
 
-    def started(self) -> list[tuple[BatchSpec, float]]:
+    def _began(self) -> list[tuple[BatchSpec, float]]:
         began = []
         while not self._started.empty():
             began.append(self._started.get())
@@ -224,7 +233,7 @@ class DaskExecutor(Executor):
                 for spec in batch.runs
             ]
 
-    def started(self) -> list[tuple[BatchSpec, float]]:
+    def _began(self) -> list[tuple[BatchSpec, float]]:
         """The batches the scheduler has handed to a worker."""
         try:
             processing = self.client.processing()
