@@ -48,7 +48,7 @@ class RunOutcome:
     :param error: the tail of ``train.py``'s stderr (or why it could not start).
     :param executor: ``host:pid`` of the process that supervised it (a Dask worker's, or the
         sweep's own).
-    :param process: the :attr:`BatchSpec.name` of the process that ran it (its logs).
+    :param process: the :attr:`~.plan.BatchSpec.name` of the process that ran it (its logs).
     :param seeds_in_process: how many runs that process trained together.
     """
 

@@ -77,14 +77,15 @@ def run_sweep(
     export_plan: SweepPlan | None = None,
 ) -> SweepSummary:
     """Execute every run of the plan not finished yet, in processes of up to
-    ``plan.seeds_per_process`` seeds (:func:`plan_batches`); record outcomes in the manifest.
+    ``plan.seeds_per_process`` seeds (:func:`~.plan.plan_batches`); record outcomes in the manifest.
 
     :param engine: ``local`` (subprocesses on this machine) or ``dask`` (a task per process).
     :param jobs: local processes at once (default: the usable cores); for ``dask`` without a
         scheduler, the workers of the local cluster started for the sweep.
     :param scheduler: address of a running Dask scheduler (``tcp://host:8786``).
     :param client: an existing ``distributed.Client`` (e.g. on a dask-jobqueue cluster).
-    :param from_export: first copy the finished runs of this export in (:func:`import_finished`).
+    :param from_export: first copy the finished runs of this export in
+        (:func:`~.export.import_finished`).
     :param export_plan: the runs to copy from the export (default: the plan's): with ``--only``,
         the plan of every configuration of the file, so that the next export of the sweep
         folder keeps the export's other configurations.

@@ -22,7 +22,7 @@ PRESET_IDENTITY = ("learner", "exploration", "statistic", "iterations")
 
 
 def preset_settings(trial: optuna.trial.FrozenTrial) -> dict[str, Any]:
-    """A trial's effective settings but its problem and bookkeeping (:data:`NOT_IN_PRESET`):
+    """A trial's effective settings but its problem and bookkeeping (:data:`~.space.NOT_IN_PRESET`):
     the learner it was tuned for (:data:`PRESET_IDENTITY`) and every other setting that is not
     ``train.py``'s default."""
     config = trial.user_attrs["config"]

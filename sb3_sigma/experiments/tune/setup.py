@@ -39,7 +39,8 @@ class TunedProblem:
 
     :param name: a built-in name or a problem file's absolute path.
     :param optimum: its optimal value at the tune's horizon, V*.
-    :param lowest: the lowest value a policy can have there, V_low (:func:`lowest_value`).
+    :param lowest: the lowest value a policy can have there, V_low
+        (:func:`~.objective.lowest_value`).
     """
 
     name: str
@@ -96,7 +97,7 @@ class TuneSetup:
         return Path(self.out) / TRIALS_DIR
 
     def record(self, by_path: bool = False) -> dict[str, Any]:
-        """What the study records of its command (:data:`STUDY_RECORD`); a rerun must match.
+        """What the study records of its command (:data:`~.study.STUDY_RECORD`); a rerun must match.
         A problem file is recorded by its name and content (:func:`problem_identity`), not its
         path, so that machines sharing a study may keep the file in different places.
 

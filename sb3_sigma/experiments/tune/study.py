@@ -112,8 +112,8 @@ def _storage_or_error(url: str) -> optuna.storages.RDBStorage:
 
 
 def open_study(setup: TuneSetup, worker: int = 0) -> optuna.Study:
-    """Create the study (recording :meth:`TuneSetup.record`) or load it and check that it was
-    made with the same settings; the worker's sampler is :func:`make_sampler`'s.
+    """Create the study (recording :meth:`~.setup.TuneSetup.record`) or load it and check that
+    it was made with the same settings; the worker's sampler is :func:`make_sampler`'s.
 
     :raises ConfigError: the study was made with other settings, or a new study would mix its
         trial folders with another's.

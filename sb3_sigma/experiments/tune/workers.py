@@ -140,7 +140,7 @@ class Objective:
 
     def _train(self, trial: optuna.Trial, configs: Sequence[RunConfig]) -> float:
         """Train the trial on every problem in turn (:meth:`_train_problem`); the pooled
-        objective (:func:`pool_scores`)."""
+        objective (:func:`~.objective.pool_scores`)."""
         setup, n = self.setup, trial.number
         retry = trial.user_attrs.get("retry_of")
         _say(f"trial {n}: started" + (f" (retry of trial {retry})" if retry is not None else ""))
@@ -202,8 +202,8 @@ class Objective:
 
     def _record(self, pooled: Score, done: Sequence[tuple[Score, int]]) -> dict[str, Any]:
         """What the trial stores of its score (user attribute ``"score"``): the ``pooled``
-        record (:func:`pool_scores` of ``done``) at the last problem's iteration, with several
-        problems each one's record under ``"problems"`` (by stem)."""
+        record (:func:`~.objective.pool_scores` of ``done``) at the last problem's iteration,
+        with several problems each one's record under ``"problems"`` (by stem)."""
         problems = self.setup.problems
         record = pooled.record(done[-1][1])
         if len(problems) > 1:
@@ -217,7 +217,7 @@ class Objective:
 def run_trials(setup: TuneSetup, worker: int = 0, study: optuna.Study | None = None) -> None:
     """One worker: run trials on the study until ``--trials`` of them count.
 
-    :param study: the study as :func:`open_study` opened it (default: open it here).
+    :param study: the study as :func:`~.study.open_study` opened it (default: open it here).
     :raises KeyboardInterrupt: Ctrl-C, once the trial it stopped is recorded.
     """
     from optuna.study import MaxTrialsCallback
