@@ -219,9 +219,7 @@ class DaskExecutor(Executor):
     def _submit(self, batch: BatchSpec) -> Any:
         key = f"{batch.name}-{self._token}"
         self._keys[key] = batch
-        return self.client.submit(
-            _dask_task, batch, self._token, key=key, pure=False, retries=0
-        )  # fmt: skip
+        return self.client.submit(_dask_task, batch, self._token, key=key, pure=False, retries=0)
 
     def _outcomes(self, future: Any, batch: BatchSpec) -> list[RunOutcome]:
         try:
