@@ -29,6 +29,11 @@ from sb3_sigma.experiments.report import (
     wilson_interval,
     write_report,
 )
+from sb3_sigma.experiments.report.curves import aligned
+from sb3_sigma.experiments.report.figures import converged_range, plot_curves
+from sb3_sigma.experiments.report.records import load_sweep
+from sb3_sigma.experiments.report.statistics import OptimalFraction
+from sb3_sigma.experiments.report.tables import table_rows
 from sb3_sigma.experiments.sweep import Manifest, plan_sweep
 from sb3_sigma.learning.config import RunConfig
 from sb3_sigma.learning.presets import load_preset
@@ -495,3 +500,81 @@ def test_a_summary_refuses_what_it_cannot_write_in_one_line(known_sweep, tmp_pat
         lines = capsys.readouterr().err.strip().splitlines()
         assert len(lines) == 1 and fragment in lines[0], lines
     assert not (tmp_path / "s").exists() and not (tmp_path / "e").exists()
+
+
+def test_the_fraction_of_optimal_runs_at_each_evaluation(known_sweep):
+    out, _ = known_sweep
+    rows = {row.name: row for row in table_rows(load_sweep(out))}
+    # a: the trainer's flags; b: the exact values (no flag); b-s4 failed, so has no curve
+    for name, optimal, runs in (("a", [0, 1, 2, 3], 5), ("b", [0, 1, 2, 2], 4),
+                                ("g", [0, 2, 4, 5], 9)):  # fmt: skip
+        flags = [run.optimal_flags() for run in rows[name].runs if run.curves]
+        fraction = OptimalFraction.of(flags)
+        assert fraction.steps.tolist() == [1000, 2000, 3000, 4000]
+        assert fraction.optimal.tolist() == optimal and fraction.runs.tolist() == [runs] * 4
+        assert fraction.fraction == pytest.approx([k / runs for k in optimal])
+        for k, low, high in zip(optimal, fraction.low, fraction.high, strict=True):
+            assert (low, high) == pytest.approx(independent_wilson(k, runs), abs=1e-12)
+    # runs evaluated at different iterations: each counts where it was evaluated
+    fraction = OptimalFraction.of([
+        (np.array([10, 20]), np.array([False, True])),
+        (np.array([20, 30]), np.array([True, True])),
+    ])  # fmt: skip
+    assert fraction.steps.tolist() == [10, 20, 30]
+    assert fraction.optimal.tolist() == [0, 2, 1] and fraction.runs.tolist() == [1, 2, 1]
+
+
+def test_the_reward_panels_range_is_the_converged_region():
+    # 101 runs: one evaluation in the first 5% of the iterations, far below (left out), and one
+    # at the end, -100, -99, ..., 0: the 1st percentile of those is the second lowest, -99
+    steps = np.array([40, 1000])
+    values = np.stack([np.full(101, -1000.0), np.arange(101) - 100.0], axis=1)
+    # from there to the optimum (the largest value when unknown), and 5% of that beyond each end
+    assert converged_range(steps, values, optimum=5.0) == pytest.approx((-104.2, 10.2))
+    assert converged_range(steps, values, optimum=None) == pytest.approx((-103.95, 4.95))
+    at_50 = np.array([50, 1000])  # 50 is 5% of the iterations: still left out
+    assert converged_range(at_50, values, optimum=0.0) == pytest.approx((-103.95, 4.95))
+    unevaluated = np.vstack([values, [[-1000.0, np.nan]]])  # a run without the last evaluation
+    assert converged_range(steps, unevaluated, optimum=0.0) == pytest.approx((-103.95, 4.95))
+    # the 5% are of the iterations after learning starts: before, the networks are untrained
+    before = np.array([400, 1000])
+    assert converged_range(before, values, 0.0)[0] == pytest.approx(-1000 - 0.05 * 1000)
+    assert converged_range(before, values, 0.0, learning_starts=500) == pytest.approx(
+        (-103.95, 4.95)
+    )
+    assert converged_range(before, values, 0.0, learning_starts=1000)[0] < -1000  # never learned
+    # every run at the optimum: a range of a tenth of it below it
+    assert converged_range(steps, np.full((3, 2), 5.0), 5.0) == pytest.approx((4.475, 5.025))
+    assert converged_range(steps, np.full((2, 2), np.nan), 2.0) is None  # no values: autoscale
+
+
+def test_figures_show_the_converged_region_unless_full_range(known_sweep, tmp_path, capsys):
+    out, _ = known_sweep
+    row = next(row for row in table_rows(load_sweep(out)) if row.name == "a")
+    steps, values = aligned([run.curves["eval/mean_reward"] for run in row.runs if run.curves])
+    assert {run.config["learning_starts"] for run in row.runs} == {5000}  # after 4,000 iterations
+    shown = plot_curves("a", row.runs, tmp_path / "a.png", OPTIMUM, np.random.default_rng(0))
+    assert shown["eval/mean_reward"] == pytest.approx(converged_range(steps, values, OPTIMUM))
+    assert shown["optimal"] == pytest.approx((-0.03, 1.03))
+    full = plot_curves("a", row.runs, tmp_path / "b.png", OPTIMUM, np.random.default_rng(0),
+                       full_range=True)  # fmt: skip
+    low, high = full["eval/mean_reward"]
+    assert low < np.nanmin(values) and high > max(np.nanmax(values), OPTIMUM)
+    assert full["eval/mean_reward"] != pytest.approx(shown["eval/mean_reward"])
+    # the flag of sb3-sigma report: the same tables, other figures
+    pngs = ("curves-a.png", "curves-b.png", "curves-group-g.png")
+    for flag, folder in (([], tmp_path / "converged"), (["--full-range"], tmp_path / "full")):
+        assert cli_main(["report", str(out), "--out", str(folder), *flag]) == 0
+        printed = capsys.readouterr().out
+        for name in pngs:
+            assert f"wrote {folder / name}" in printed
+            assert (folder / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    converged, full_md = ((tmp_path / f / "known.md").read_text() for f in ("converged", "full"))
+    assert "The reward panels show the converged region" in converged
+    assert "The reward panels show every value." in full_md
+    assert converged.split("## Learning curves")[0] == full_md.split("## Learning curves")[0]
+    own = (out / "report" / "known.csv").read_text()
+    assert (tmp_path / "converged" / "known.csv").read_text() == own
+    for name in pngs:
+        assert (tmp_path / "converged" / name).read_bytes() == (out / "report" / name).read_bytes()
+        assert (tmp_path / "full" / name).read_bytes() != (out / "report" / name).read_bytes()
