@@ -543,8 +543,15 @@ def test_the_reward_panels_range_is_the_converged_region():
         (-103.95, 4.95)
     )
     assert converged_range(before, values, 0.0, learning_starts=1000)[0] < -1000  # never learned
-    # every run at the optimum: a range of a tenth of it below it
+    # a mean over runs above the optimum (noisy evaluation rewards) stays in sight
+    noisy = np.array([[0.0, 4.0], [0.0, 8.0], [-20.0, -4.0]])  # at 1000: mean 8 / 3
+    bottom = -4.0 + 0.02 * 8  # the 1st percentile of -4, 4 and 8
+    assert converged_range(steps, noisy, 2.0) == pytest.approx(
+        (bottom - 0.05 * (8 / 3 - bottom), 8 / 3 + 0.05 * (8 / 3 - bottom))
+    )
+    # every run at the optimum, or just below it: a range of a tenth of the optimum's size
     assert converged_range(steps, np.full((3, 2), 5.0), 5.0) == pytest.approx((4.475, 5.025))
+    assert converged_range(steps, np.full((3, 2), -3.0), -2.9) == pytest.approx((-3.2045, -2.8855))
     assert converged_range(steps, np.full((2, 2), np.nan), 2.0) is None  # no values: autoscale
 
 

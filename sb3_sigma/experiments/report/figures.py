@@ -26,8 +26,10 @@ OPTIMAL_PANEL = "optimal"
 SKIPPED_START = 0.05
 #: ... from this percentile of them ...
 LOW_PERCENTILE = 1.0
-#: ... up to the optimum, and this fraction of that range beyond either end.
+#: ... up to the optimum, and this fraction of that range beyond either end ...
 HEADROOM = 0.05
+#: ... a range at least this fraction of the optimum's size (of 1 where it is smaller).
+MIN_SPAN = 0.1
 RUN_COLOUR, MEAN_COLOUR, OPTIMAL_COLOUR, THESIS_COLOUR = "#9a9a9a", "#1f4e99", "#1b7a3a", "#c0392b"
 
 
@@ -35,16 +37,17 @@ def converged_range(
     steps: np.ndarray, values: np.ndarray, optimum: float | None, learning_starts: int = 0
 ) -> tuple[float, float] | None:
     """The y-range of a reward panel that shows where the runs converge: from the 1st percentile
-    of the values after the first 5% of the iterations up to the optimum, and 5% of that range
-    beyond either end (so that lines at either end stay in sight).
+    of the values after the first 5% of the iterations up to the optimum (or the mean over runs
+    where that is higher: an evaluation reward is an estimate), and 5% of that range beyond either
+    end (so that lines at either end stay in sight); at least a tenth of the optimum's size.
 
     The 5% are of the iterations after learning starts: the evaluations before it are of the
-    untrained networks (a tenth of a short preset's iterations or more); of all of them where
-    learning starts after the last evaluation.
+    untrained networks (a tenth of a short preset's iterations or more). Runs whose learning
+    starts only after their last evaluation are taken from their first.
 
     :param steps: the iterations of the evaluations, [steps].
     :param values: the runs' values there, [runs, steps], ``nan`` where a run has none.
-    :param optimum: the optimal value; ``None`` when unknown (then the largest value there).
+    :param optimum: the optimal value; ``None`` when unknown (then up to the largest value).
     :param learning_starts: the iteration at which learning starts.
     :return: (bottom, top); ``None`` when no value lies after the first 5% of the iterations.
     """
@@ -52,15 +55,17 @@ def converged_range(
         return None
     start = learning_starts if learning_starts < steps.max() else 0  # else it never learned
     late = values[:, steps > start + SKIPPED_START * (steps.max() - start)]
-    late = late[~np.isnan(late)]
-    if late.size == 0:
+    known = late[~np.isnan(late)]
+    if known.size == 0:
         return None
-    bottom = float(np.percentile(late, LOW_PERCENTILE))
-    top = float(late.max()) if optimum is None else optimum
-    span = top - bottom
-    if span <= 0:  # every value at or above the optimum: a range of a tenth of it below it
-        span = 0.1 * max(abs(top), 1.0)
-        bottom = top - span
+    bottom = float(np.percentile(known, LOW_PERCENTILE))
+    if optimum is None:
+        top = float(known.max())
+    else:
+        evaluated = ~np.isnan(late).all(axis=0)
+        top = max(optimum, float(np.nanmean(late[:, evaluated], axis=0).max()))
+    span = max(top - bottom, MIN_SPAN * max(abs(top), 1.0))  # runs all at one value: not a sliver
+    bottom = min(bottom, top - span)
     return bottom - HEADROOM * span, top + HEADROOM * span
 
 
@@ -152,7 +157,7 @@ def _plot_optimal_fraction(axis, flags: list, thesis: dict | None) -> None:
     if thesis:
         share = thesis["optimal"] / thesis["runs"]
         source = f"thesis {thesis['source']}" if thesis.get("source") else "thesis"
-        axis.axhline(share, color=THESIS_COLOUR, linestyle="--", linewidth=1.2,
+        axis.axhline(share, color=THESIS_COLOUR, linestyle=(0, (4, 3)), linewidth=1.6, zorder=4,
                      label=f"{source}:\n{thesis['optimal']} / {thesis['runs']} at the end\n"
                      "(1,000,000 iterations)")  # fmt: skip
     axis.set_ylim(-0.03, 1.03)
