@@ -14,6 +14,7 @@ import numpy as np
 
 from ...errors import ConfigError
 from ..experiment import budget_text, budget_words, load_experiment
+from ..sweep.plan import NOT_THESIS_NOTE
 from .records import RunRecord, Sweep
 from .statistics import (
     AGREES,
@@ -31,12 +32,6 @@ BUDGET_COLUMNS = (
     "iterations", "learning_rate", "reward_scale", "learning_starts", "target_update_interval",
     "buffer_size", "final_eval_episodes",
 )  # fmt: skip
-#: What a row at another budget than the thesis's says (the thesis's budget: Table 5.4 and
-#: section 5.3, 1,000,000 iterations per run, 50 runs per configuration).
-NOT_THESIS_NOTE = (
-    "NOT the thesis budget (thesis Table 5.4 and section 5.3): numbers are not comparable one to "
-    "one"
-)
 
 
 @dataclass

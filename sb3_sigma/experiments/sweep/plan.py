@@ -29,7 +29,12 @@ from ..experiment import Experiment, budget_text, budget_words, resolve_settings
 #: Seeds of a configuration trained in one process by default: a thesis table row (50 seeds)
 #: in one process, where training costs about as much per iteration as one seed alone.
 DEFAULT_SEEDS_PER_PROCESS = 50
-NOT_THESIS_NOTE = "NOT the thesis budget (SPEC section 3): numbers are not comparable one to one"
+#: What a sweep at another budget than the thesis's says (the thesis's budget: Table 5.4 and
+#: section 5.3, 1,000,000 iterations per run, 50 runs per configuration).
+NOT_THESIS_NOTE = (
+    "NOT the thesis budget (thesis Table 5.4 and section 5.3): numbers are not comparable one to "
+    "one"
+)
 
 
 def default_checkpoint_interval(config: RunConfig) -> int:
