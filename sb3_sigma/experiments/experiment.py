@@ -10,7 +10,7 @@ adds its settings to that shared budget. Keys are ``train.py`` flags
 without the dashes (``learning-rate`` or ``learning_rate``), checked against the one schema of run
 settings (:mod:`sb3_sigma.learning.config`); precedence, lowest first: ``[settings]``, the
 configuration, the budget, ``--set KEY=VALUE`` on the command line. Any of these tables may say
-``preset = "fast"``: that preset's settings, which the table's other keys override.
+``preset = "quick"``: that preset's settings, which the table's other keys override.
 
 :func:`load_experiment` reads and checks a file into an :class:`Experiment`;
 :func:`resolve_settings` merges one configuration's settings under a budget and
@@ -299,14 +299,15 @@ def shared_budgets() -> dict[str, dict[str, Any]]:
 def _settings(table: Any, where: str) -> dict[str, Any]:
     """Check a table of run settings; keys become :class:`RunConfig` field names. A key
     ``preset = "NAME"`` stands for that preset's settings (``train.py --preset``), which the
-    table's other keys override."""
+    table's other keys override; a preset's former name still names it, so that the copy of an
+    experiment file kept with its results reads as it did."""
     if not isinstance(table, dict):
         raise ConfigError(f"{where}: expected a table of train.py settings, got {table!r}")
     settings: dict[str, Any] = {}
     if "preset" in table:
         table = dict(table)
         try:
-            settings.update(load_preset(str(table.pop("preset"))).settings)
+            settings.update(load_preset(str(table.pop("preset")), former=True).settings)
         except ConfigError as error:
             raise ConfigError(f"{where}: {error}") from None
     for key, value in table.items():
@@ -417,7 +418,7 @@ def _changed_of_preset(preset: str, configs: Sequence[RunConfig]) -> str:
     """The budget settings (but the iterations and restarts, which the label names anyway) in
     which every run differs from ``preset``, as ``key=value``, comma-separated."""
     try:
-        base = dataclasses.replace(DEFAULTS, **load_preset(preset).settings)
+        base = dataclasses.replace(DEFAULTS, **load_preset(preset, former=True).settings)
     except ConfigError:  # a preset file since removed: name no changes rather than fail
         return ""
     keys = [key for key in BUDGET_KEYS if key not in ("iterations", "restarts")]

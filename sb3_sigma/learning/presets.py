@@ -1,20 +1,30 @@
 """Presets: named sets of ``train.py`` settings, shipped as TOML files in ``sb3_sigma/presets/``.
 
-``train.py --preset fast`` starts from the preset's settings; flags given on the command line
+``train.py --preset quick`` starts from the preset's settings; flags given on the command line
 override them. A preset file records how it was found::
 
-    name = "fast"
-    description = "sigma-delta-DQN on Dec-Tiger h=3, tuned for 10,000 iterations"
+    name = "sigma-delta"
+    description = "what it is for, in one line"
 
     [found]                      # free-form: command, trials, seeds, date, objective ...
     command = "sb3-sigma tune --learner sigma-delta ..."
     date = "2026-12-14"
+    formerly = "fast-oh-expected"          # the name it had before (optional)
+    evaluated_by = "fast-oh-expected-dectiger"   # its row in experiments/presets.toml (optional)
+    evaluated_seeds = 50         # on Dec-Tiger h=3, the evaluation seeds 0-49 ...
+    evaluated_optimal = 50       # ... of which this many ended with an optimal policy
 
     [settings]                   # RunConfig fields (train.py flags without the dashes)
     learner = "sigma-delta"
     learning_rate = 0.003
 
-``sb3-sigma tune`` writes such a file (:func:`write_preset`).
+``sb3-sigma presets`` lists the shipped presets; ``sb3-sigma tune`` writes such a file
+(:func:`write_preset`). Presets no longer shipped lie in the repository's
+``experiments/presets/`` (:data:`RETIRED_DIR`), loadable by path
+(``--preset experiments/presets/fast.toml``). A former name (a renamed preset's ``formerly``, a
+retired preset's name) is refused on the command line with the name to use instead; the records
+of runs made under it (experiment files, sweep manifests) still resolve it (:func:`load_preset`
+with ``former=True``).
 """
 
 from __future__ import annotations
@@ -35,6 +45,10 @@ else:  # pragma: no cover
 
 #: Where the shipped presets live.
 PRESET_DIR = Path(__file__).resolve().parent.parent / "presets"
+#: Where the retired presets live: in a checkout of the repository only, not in the package.
+RETIRED_DIR = PRESET_DIR.parent.parent / "experiments" / "presets"
+#: How a retired preset's file is given from the repository's root.
+RETIRED_PATH = "experiments/presets/{name}.toml"
 
 
 @dataclass
@@ -59,11 +73,25 @@ def available() -> list[str]:
     return sorted(path.stem for path in PRESET_DIR.glob("*.toml"))
 
 
-def preset_path(name: str, given_by: str = "--preset") -> Path:
+def renamed() -> dict[str, str]:
+    """The shipped presets' former names (``formerly`` in their ``[found]``): former -> name."""
+    names = {}
+    for path in PRESET_DIR.glob("*.toml"):
+        found = _read(path).get("found")
+        former = found.get("formerly") if isinstance(found, dict) else None
+        if isinstance(former, str):
+            names[former] = path.stem
+    return names
+
+
+def preset_path(name: str, given_by: str = "--preset", former: bool = False) -> Path:
     """The file of preset ``name``: a shipped preset's name, or a path to a ``.toml`` file.
 
     :param given_by: the flag that gave it, for the error.
-    :raises ConfigError: no such preset.
+    :param former: also accept a former name (a renamed preset's ``formerly``, or a retired
+        preset's name while :data:`RETIRED_DIR` has its file): for the records of runs made
+        under it, which name it as it was called then.
+    :raises ConfigError: no such preset; a former name (when not ``former``) names the one to use.
     """
     if name.endswith(".toml"):
         path = Path(name)
@@ -71,26 +99,52 @@ def preset_path(name: str, given_by: str = "--preset") -> Path:
             raise ConfigError(f"{given_by} {name}: no such file; give a preset file or a name")
         return path
     path = PRESET_DIR / f"{name}.toml"
-    if not path.is_file():
+    if path.is_file():
+        return path
+    new_name = renamed().get(name)
+    retired = RETIRED_DIR / f"{name}.toml"
+    if former and new_name is not None:
+        return PRESET_DIR / f"{new_name}.toml"
+    if former and retired.is_file():
+        return retired
+    listing = "see sb3-sigma presets"
+    if new_name is not None:
         raise ConfigError(
-            f"{given_by} {name!r} is not a preset; choose one of {', '.join(available())}, or give "
-            "a .toml file"
+            f"{given_by} {name!r} is the former name of preset {new_name!r}; use {given_by} "
+            f"{new_name} ({listing})"
         )
-    return path
+    if retired.is_file():
+        raise ConfigError(
+            f"{given_by} {name!r} is a retired preset; give its file, {given_by} "
+            f"{RETIRED_PATH.format(name=name)}, from the repository's root ({listing})"
+        )
+    raise ConfigError(
+        f"{given_by} {name!r} is not a preset; choose one of {', '.join(available())} "
+        f"({listing}), or give a .toml file"
+    )
 
 
-def load_preset(name: str, given_by: str = "--preset") -> Preset:
+def _read(path: Path) -> dict[str, Any]:
+    """A preset file's TOML.
+
+    :raises ConfigError: it is not TOML.
+    """
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+        raise ConfigError(f"{path} is not a TOML preset file ({error})") from None
+
+
+def load_preset(name: str, given_by: str = "--preset", former: bool = False) -> Preset:
     """Read and check a preset (:func:`preset_path`).
 
     :param given_by: the flag that gave it, for the errors.
+    :param former: also accept a former name (:func:`preset_path`).
     :raises ConfigError: no such preset, a file that is not TOML, an unknown or managed
         setting, or a value out of range (naming the file and the key).
     """
-    path = preset_path(name, given_by)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
-        raise ConfigError(f"{path} is not a TOML preset file ({error})") from None
+    path = preset_path(name, given_by, former)
+    data = _read(path)
     raw = data.get("settings", {})
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: [settings] must be a table of train.py settings")
