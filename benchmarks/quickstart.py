@@ -8,8 +8,8 @@ the great majority of seeds exactly optimal (issue 11; not a test).
 
 It runs the quick start's training command, ``train.py --preset quick --seeds 0-7``, in a child
 process with one torch thread, and in the same run the command it replaced
-(``--preset fast-oh-expected-5k``, 5,000 iterations of other settings) as the baseline, each into
-a temporary folder. It prints for each the wall and CPU seconds (the import and every
+(``--preset experiments/presets/fast-oh-expected-5k.toml``, a retired preset: 5,000 iterations of
+other settings) as the baseline, each into a temporary folder. It prints for each the wall and CPU seconds (the import and every
 evaluation included, as a user sees it), the seeds optimal at the end and by their best models,
 the peak resident memory, then the ratios: the quick start's time over the 60-second target and
 over the baseline's. The machines are noisy (their speed drifts by a quarter within a day), so
@@ -44,7 +44,7 @@ from statistics import geometric_mean
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_SECONDS = 60.0
 QUICK_START = "quick"
-BASELINE = "fast-oh-expected-5k"
+BASELINE = "experiments/presets/fast-oh-expected-5k.toml"  # from ROOT, where the children run
 SEEDS = "0-7"
 SUMMARY = re.compile(r"(\d+) seeds, (\d+) optimal \((\d+) by their best models\)")
 
@@ -189,7 +189,8 @@ def main() -> None:
                     break
         else:
             for preset in [QUICK_START] + ([] if args.no_baseline else [BASELINE]):
-                rows.append(Child(preset, preset, args.iterations, scratch / preset).wait())
+                name = Path(preset).stem
+                rows.append(Child(name, preset, args.iterations, scratch / name).wait())
                 if rows[-1]["error"]:
                     break
     for row in rows:

@@ -1,4 +1,5 @@
-"""The ``sb3-sigma`` command line: ``info``, ``solve``, ``sweep``, ``report`` and ``tune``.
+"""The ``sb3-sigma`` command line: ``info``, ``solve``, ``presets``, ``sweep``, ``report`` and
+``tune``.
 
 Every subcommand is one :class:`Command` in :data:`COMMANDS`: a name, a one-line help, a function
 adding its arguments to an ``argparse`` parser and a function running it on the parsed namespace.
@@ -194,6 +195,71 @@ def solution_record(problem: DecPOMDP, horizon: int, solution: Any, seconds: flo
     }
 
 
+# --- presets -------------------------------------------------------------------------------------
+
+
+def add_presets_arguments(parser: argparse.ArgumentParser) -> None:
+    """``presets`` takes no arguments."""
+
+
+def run_presets(args: argparse.Namespace) -> int:
+    from .learning.presets import available, load_preset
+
+    print("\n".join(preset_table([load_preset(name) for name in available()])))
+    return 0
+
+
+def preset_table(presets: Sequence[Any]) -> list[str]:
+    """The lines of ``sb3-sigma presets``: per preset its name, learner (and exploration), budget,
+    measured rate and purpose, then what the rate is.
+
+    :param presets: :class:`~sb3_sigma.learning.presets.Preset` objects, in the table's order.
+    """
+    from .learning.config import DEFAULTS
+    from .learning.presets import RETIRED_PATH
+
+    header = ("preset", "learner", "budget", "optimal [95% Wilson]", "purpose")
+    rows = [header]
+    for preset in presets:
+        settings = preset.settings
+        if "learner" in settings:
+            exploration = settings.get("exploration", DEFAULTS.exploration)
+            learner = f"{settings['learner']}, {exploration}"
+        else:
+            learner = "any (--learner)"
+        budget = f"{settings.get('iterations', DEFAULTS.iterations):,} iterations"
+        restarts = settings.get("restarts", DEFAULTS.restarts)
+        if restarts > 1:
+            budget += f" x {restarts} restarts"
+        rows.append((preset.name, learner, budget, measured_rate(preset.found), preset.description))
+    widths = [max(len(row[k]) for row in rows) for k in range(len(header) - 1)]
+    lines = [
+        "  ".join([*(cell.ljust(w) for cell, w in zip(row, widths, strict=False)), row[-1]])
+        for row in rows
+    ]
+    lines += [
+        "",
+        "optimal: the evaluation seeds 0-49 (never used in tuning) whose final greedy policy is "
+        "exactly optimal on Dec-Tiger h=3",
+        "(experiments/presets.toml, reported in experiments/results/presets/). train.py --preset "
+        "NAME starts from a preset;",
+        f"a retired preset is a file: --preset {RETIRED_PATH.format(name='NAME')}.",
+    ]
+    return lines
+
+
+def measured_rate(found: dict[str, Any]) -> str:
+    """``45/50 [0.79, 0.96]`` from a preset's ``evaluated_optimal`` and ``evaluated_seeds``
+    (the 95 % Wilson interval), ``-`` where none was measured."""
+    from .experiments.report import wilson_interval
+
+    optimal, seeds = found.get("evaluated_optimal"), found.get("evaluated_seeds")
+    if not isinstance(optimal, int) or not isinstance(seeds, int) or seeds < 1:
+        return "-"
+    low, high = wilson_interval(optimal, seeds)
+    return f"{optimal}/{seeds} [{low:.2f}, {high:.2f}]"
+
+
 # --- sweep and report ---------------------------------------------------------------------------
 
 
@@ -255,6 +321,12 @@ COMMANDS: list[Command] = [
     ),
     Command(
         "solve", "compute the exact optimal policy by enumeration", add_solve_arguments, run_solve
+    ),
+    Command(
+        "presets",
+        "list the shipped presets of train.py --preset: purpose, learner, budget and measured rate",
+        add_presets_arguments,
+        run_presets,
     ),
     Command(
         "sweep",

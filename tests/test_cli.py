@@ -256,3 +256,63 @@ def test_lenient_flag_loads_madp_example():
     assert lenient.returncode == 0, lenient.stderr
     assert "UserWarning" in lenient.stderr or "warning" in lenient.stderr.lower()
     assert json.loads(lenient.stdout)["horizon"] == 2
+
+
+#: ``sb3-sigma presets``: each shipped preset's row but its purpose (its file's description),
+#: the rates those of the presets' committed report (experiments/results/presets/).
+PRESET_ROWS = {
+    "idqn": "idqn                  idqn, individual-actions   6,000 iterations                 "
+    "29/50 [0.44, 0.71]    ",
+    "quick": "quick                 sigma-delta, sequenced     2,500 iterations                 "
+    "45/50 [0.79, 0.96]    ",
+    "sigma": "sigma                 sigma, individual-actions  6,000 iterations                 "
+    "20/50 [0.28, 0.54]    ",
+    "sigma-delta": "sigma-delta           sigma-delta, sequenced     10,000 iterations          "
+    "      50/50 [0.93, 1.00]    ",
+    "sigma-delta-restarts": "sigma-delta-restarts  sigma-delta, sequenced     10,000 iterations "
+    "x 16 restarts  50/50 [0.93, 1.00]    ",
+    "thesis": "thesis                any (--learner)            1,000,000 iterations             "
+    "-                     ",
+}
+
+
+def test_presets_prints_each_shipped_preset_with_its_measured_rate():
+    from sb3_sigma.learning.presets import load_preset
+
+    result = sb3_sigma("presets")
+    assert result.returncode == 0 and result.stderr == "", result.stderr
+    lines = result.stdout.splitlines()
+    assert lines[0] == (
+        "preset                learner                    budget                           "
+        "optimal [95% Wilson]  purpose"
+    )
+    folder = REPO_ROOT / "sb3_sigma" / "presets"
+    descriptions = {name: load_preset(name).description for name in PRESET_ROWS}
+    assert lines[1:7] == [row + descriptions[name] for name, row in PRESET_ROWS.items()]
+    assert sorted(path.stem for path in folder.glob("*.toml")) == list(PRESET_ROWS)
+    assert lines[7] == "" and "--preset experiments/presets/NAME.toml" in lines[-1]
+
+
+def test_presets_stays_light_and_takes_no_arguments():
+    code = (
+        "import sys; from sb3_sigma.cli import main; main(['presets']); "
+        "assert 'torch' not in sys.modules and 'stable_baselines3' not in sys.modules"
+    )
+    light = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True,
+                           text=True, timeout=60)  # fmt: skip
+    assert light.returncode == 0, light.stderr
+    assert "unrecognized arguments: quick" in assert_one_line_error(sb3_sigma("presets", "quick"))
+
+
+def test_an_experiment_file_naming_no_preset_is_one_line_pointing_to_presets(tmp_path):
+    """(``train.py --preset`` is tested in test_presets.py.)"""
+    experiment = tmp_path / "e.toml"
+    experiment.write_text('experiment = "e"\nseeds = 1\n[[configuration]]\nname = "a"\n'
+                          'preset = "fastest"\n')  # fmt: skip
+    line = assert_one_line_error(sb3_sigma("sweep", str(experiment), "--out", str(tmp_path / "o")))
+    assert line == (
+        f"sb3-sigma: error: {experiment} configuration a: --preset 'fastest' is not a preset; "
+        "choose one of idqn, quick, sigma, sigma-delta, sigma-delta-restarts, thesis (see "
+        "sb3-sigma presets), or give a .toml file"
+    )
+    assert not (tmp_path / "o").exists()

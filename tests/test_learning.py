@@ -2,9 +2,10 @@
 
 Four short budgets, none the thesis's: an older hand-made one (fewer iterations, a larger step
 size and rewards scaled by 0.02, dense first layers over the AOH statistic), the tuned
-``fast-oh`` preset, ``fast-oh-expected-5k`` (the first 5,000 of ``fast-oh-expected``'s 10,000
-iterations, with expected rewards; the quick start's until 2026-12-22) and ``quick``, the
-README's quick start (2,500 iterations); each runs in a quarter of a minute to over a minute.
+``fast-oh`` preset, ``fast-oh-expected-5k`` (the first 5,000 of ``sigma-delta``'s 10,000
+iterations, with expected rewards; the quick start's until 2026-12-22; both retired to
+``experiments/presets/``) and ``quick``, the README's quick start (2,500 iterations); each runs in
+a quarter of a minute to over a minute.
 (``fast``, over the AOH statistic, ends optimal for seed 9 too, but its two minutes repeat what
 the first test covers.)
 Few seeds reach the optimum at these budgets, and which ones depends on float rounding: the seeds
@@ -19,7 +20,10 @@ seeds 0-19 at the older budget (only 8 and 12 reach it; dense first layers,
 import pytest
 
 from sb3_sigma.learning.config import RunConfig
+from sb3_sigma.learning.presets import RETIRED_DIR
 from sb3_sigma.learning.trainer import Trainer
+
+pytestmark = pytest.mark.slow  # real learning, a quarter of a minute to over a minute a test
 
 
 def test_sigma_delta_dqn_reaches_the_exact_optimum(tmp_path):
@@ -41,17 +45,19 @@ def test_sigma_delta_dqn_reaches_the_exact_optimum(tmp_path):
 @pytest.mark.parametrize(
     ("preset", "seed"),
     [
-        ("fast-oh", 9),  # its inputs are narrow, its first layers dense
-        ("fast-oh-expected-5k", 0),  # the quick start's until 2026-12-22 (0-7 but 1 and 6)
+        (RETIRED_DIR / "fast-oh.toml", 9),  # its inputs are narrow, its first layers dense
+        (RETIRED_DIR / "fast-oh-expected-5k.toml", 0),  # the quick start's until 2026-12-22
+        # (0-7 but 1 and 6)
         ("quick", 0),  # the README's quick start (seeds 0-7 but 5 end optimal)
     ],
+    ids=["fast-oh", "fast-oh-expected-5k", "quick"],
 )
 def test_a_tuned_preset_reaches_the_exact_optimum(tmp_path, preset, seed):
     """``train.py --preset PRESET`` on one seed: the same numbers alone as in the batch of seeds
     it was screened in (0-11; the quick starts' 0-49), where it ends optimal."""
     from sb3_sigma.learning.presets import load_preset
 
-    settings = load_preset(preset).settings
+    settings = load_preset(str(preset)).settings  # a shipped name, or a retired preset's file
     config = RunConfig(**{**settings, "seed": seed, "progress": False, "final_eval_episodes": 100})
     trainer = Trainer(config, tmp_path)
     (result,) = trainer.train()

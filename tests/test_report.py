@@ -358,14 +358,20 @@ def test_budget_labels_cannot_be_misread():
         "quick budget: NOT the thesis budget (8,000 iterations, best of 16 restarts, 4 seeds)"
     )
     # a preset's own settings are named as the preset's, not as a changed thesis budget, with
-    # the budget settings the runs change (but the iterations, said anyway)
-    fast = load_preset("fast").settings
+    # the budget settings the runs change (but the iterations, said anyway); runs recorded under
+    # a retired preset's name ("fast", as the committed presets results) still name what changed
+    fast = load_preset("fast", former=True).settings
     assert label(shortened, 50, "fast", **fast) == (
         "preset fast: NOT the thesis budget (6,000 iterations, 50 seeds)"
     )
     assert label(quick, 5, "fast", **{**fast, "iterations": 8000, "expected_rewards": True}) == (
         "preset fast, quick budget with expected_rewards=True: NOT the thesis budget (8,000 "
         "iterations, 5 seeds)"
+    )
+    idqn = {**load_preset("idqn").settings, "expected_rewards": True}
+    assert label(shortened, 50, "fast-idqn", **idqn) == (  # idqn's name when it ran
+        "preset fast-idqn with expected_rewards=True: NOT the thesis budget (6,000 iterations, 50 "
+        "seeds)"
     )
     assert label(thesis, 50, "thesis") == "thesis settings, 1,000,000 iterations, 50 seeds"
 

@@ -103,12 +103,14 @@ def test_every_thesis_experiment_plans_under_both_budgets(tmp_path, name, config
         assert "not the thesis budget" in spec.record["note"].lower()
 
 
-def test_the_presets_experiment_plans_each_preset_unchanged(tmp_path):
+def test_the_presets_experiment_plans_each_preset_unchanged(tmp_path, monkeypatch):
     """experiments/presets.toml: every configuration ``<preset>-<problem>`` is its preset's
     settings on its problem, valid at its horizon (the h = 4 rows set four hidden sizes and their
-    own budget)."""
-    from sb3_sigma.learning.presets import available, load_preset
+    own budget); it is named as its preset was when it ran, and names a retired preset by its
+    file (from the repository's root, as the file is run)."""
+    from sb3_sigma.learning.presets import RETIRED_DIR, load_preset
 
+    monkeypatch.chdir(ROOT)
     experiment = load_experiment(EXPERIMENTS / "presets.toml")
     plan = plan_sweep(experiment, tmp_path, seeds=1)
     h4_budget = {"hidden_sizes", "iterations", "eval_interval"}
@@ -117,9 +119,13 @@ def test_the_presets_experiment_plans_each_preset_unchanged(tmp_path):
            "fast-oh-expected-dectiger-h4": h4_budget,
            "quick-dectiger-h4": h4_budget}  # fmt: skip
     for c in experiment.configurations:
-        name = max((p for p in available() if c.name.startswith(f"{p}-")), key=len)
+        preset = load_preset(c.preset)
+        assert c.name.startswith(f"{preset.found.get('formerly', preset.name)}-"), c.name
+        retired = RETIRED_DIR / f"{preset.name}.toml"
+        assert c.preset == (f"experiments/presets/{preset.name}.toml" if retired.is_file()
+                            else preset.name), c.name  # fmt: skip
         config = plan.configs[f"{c.name}-s0"].validate()
-        kept = {k: v for k, v in load_preset(name).settings.items() if k not in own.get(c.name, ())}
+        kept = {k: v for k, v in preset.settings.items() if k not in own.get(c.name, ())}
         assert {k: getattr(config, k) for k in kept} == kept, c.name
     h4 = plan.configs["fast-dectiger-h4-oh-s0"]
     assert (h4.horizon, h4.statistic, h4.hidden_sizes) == (4, "oh", [16, 16, 16, 16])
@@ -168,13 +174,13 @@ def test_the_progress_line_names_the_budget_as_the_report_does(tmp_path):
     quick = plan_sweep(experiment, tmp_path / "quick", seeds=1, budget="quick")
     assert quick.label == "row [quick budget: NOT the thesis budget (8,000 iterations)]"
     path.write_text(
-        'experiment = "row"\nseeds = 1\n[settings]\npreset = "fast"\n'
-        '[[configuration]]\nname = "a"\n[[configuration]]\nname = "b"\npreset = "fast-idqn"\n'
+        'experiment = "row"\nseeds = 1\n[settings]\npreset = "idqn"\n'
+        '[[configuration]]\nname = "a"\n[[configuration]]\nname = "b"\npreset = "sigma"\n'
     )
     presets = plan_sweep(load_experiment(path), tmp_path / "presets", seeds=1)
-    assert presets.presets == ["fast", "fast-idqn"]
+    assert presets.presets == ["idqn", "sigma"]
     assert presets.label == (
-        "row [presets fast, fast-idqn: NOT the thesis budget (6,000 iterations)]"
+        "row [presets idqn, sigma: NOT the thesis budget (6,000 iterations)]"
     )
 
 

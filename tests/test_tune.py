@@ -218,7 +218,10 @@ def test_enqueue_turns_a_preset_into_the_params_of_a_trial_that_trains_it():
     flags = ["tune", "--learner", "sigma-delta", "--statistic", "oh", "--trials", "1",
              "--seeds-per-trial", "2", "--iterations", "10000", "--set",
              "final_eval_episodes=1000", "--set", "learning_rate_final=0"]  # fmt: skip
-    setup = prepare(build_parser().parse_args([*flags, "--enqueue", "fast-oh-10k-tuned"]))
+    from sb3_sigma.learning.presets import RETIRED_DIR
+
+    tuned = str(RETIRED_DIR / "fast-oh-10k-tuned.toml")  # a retired preset, given by its file
+    setup = prepare(build_parser().parse_args([*flags, "--enqueue", tuned]))
     ((name, params),) = setup.enqueued
     assert name == "fast-oh-10k-tuned"
     assert params == {  # trial 20 of the study that found it
@@ -228,28 +231,33 @@ def test_enqueue_turns_a_preset_into_the_params_of_a_trial_that_trains_it():
         "exploration_fraction": 0.1, "loss": "mse", "optimizer": "rmsprop", "double_dqn": True,
         "hidden_size": 64,
     }  # fmt: skip
-    preset = load_preset("fast-oh-10k-tuned")
+    preset = load_preset(tuned)
     settings = effective_settings(setup.base, params)
     assert {k: settings[k] for k in preset.settings if k != "eval_interval"} == {
         k: v for k, v in preset.settings.items() if k != "eval_interval"
     }  # the trial trains the preset (the study's 20 evaluations are every 500 too)
     errors = {
-        "fast-oh-10k-tuned": (flags[:-2], "learning_rate_final=0.0 where this study's trials "
-                              "have None; give the study --set learning_rate_final=0.0"),
-        "fast": (flags, "statistic='aoh' where this study's trials have 'oh'; give the study "
-                 "--statistic aoh"),
+        tuned: (flags[:-2], "learning_rate_final=0.0 where this study's trials have None; "
+                "give the study --set learning_rate_final=0.0"),
+        str(RETIRED_DIR / "fast.toml"): (flags, "statistic='aoh' where this study's trials have "
+                                         "'oh'; give the study --statistic aoh"),
         "thesis": ([*flags[:-4], "--statistic", "aoh", "--set", "final_eval_episodes=10000"],
                    "its batch_size 50 is outside the search space ((16, 32, 64)); give the "
                    "study --set batch_size=50"),
-        "fast-oh": (flags, "learning_rate_final=None where this study's trials have 0.0; "
-                    "drop the study's --set learning_rate_final"),
+        str(RETIRED_DIR / "fast-oh.toml"): (flags, "learning_rate_final=None where this study's "
+                                            "trials have 0.0; drop the study's --set "
+                                            "learning_rate_final"),
         "no-such-preset": (flags, "--enqueue 'no-such-preset' is not a preset"),
+        "fast-oh-expected": (flags, "--enqueue 'fast-oh-expected' is the former name of preset "
+                             "'sigma-delta'; use --enqueue sigma-delta"),
+        "fast-oh-10k-tuned": (flags, "--enqueue 'fast-oh-10k-tuned' is a retired preset; give "
+                              "its file, --enqueue "),
     }  # fmt: skip
     for preset_name, (given, message) in errors.items():
         with pytest.raises(ConfigError) as error:
             prepare(build_parser().parse_args([*given, "--enqueue", preset_name]))
         assert message in str(error.value)
-    sizes = [*flags, "--set", "hidden_sizes=16,16,16", "--enqueue", "fast-oh-10k-tuned"]
+    sizes = [*flags, "--set", "hidden_sizes=16,16,16", "--enqueue", tuned]
     with pytest.raises(ConfigError, match="hidden_sizes=16,16,16 to the study|64,64,64"):
         prepare(build_parser().parse_args(sizes))
     uneven = preset.settings | {"hidden_sizes": [64, 16, 64], "learning_rate_final": 0.0}

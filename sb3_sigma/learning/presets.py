@@ -30,6 +30,7 @@ with ``former=True``).
 from __future__ import annotations
 
 import math
+import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -116,7 +117,7 @@ def preset_path(name: str, given_by: str = "--preset", former: bool = False) -> 
     if retired.is_file():
         raise ConfigError(
             f"{given_by} {name!r} is a retired preset; give its file, {given_by} "
-            f"{RETIRED_PATH.format(name=name)}, from the repository's root ({listing})"
+            f"{os.path.relpath(retired)} ({listing})"
         )
     raise ConfigError(
         f"{given_by} {name!r} is not a preset; choose one of {', '.join(available())} "
