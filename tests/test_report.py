@@ -359,7 +359,8 @@ def test_budget_labels_cannot_be_misread():
     )
     # a preset's own settings are named as the preset's, not as a changed thesis budget, with
     # the budget settings the runs change (but the iterations, said anyway); runs recorded under
-    # a retired preset's name ("fast", as the committed presets results) still name what changed
+    # a retired preset's name ("fast", as in the committed presets results) still name what
+    # changed
     fast = load_preset("fast", former=True).settings
     assert label(shortened, 50, "fast", **fast) == (
         "preset fast: NOT the thesis budget (6,000 iterations, 50 seeds)"

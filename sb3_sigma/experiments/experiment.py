@@ -399,7 +399,7 @@ def budget_text(budget: str, thesis_budget: bool, presets: Sequence[str | None] 
     :param budget: the budget's name in the experiment file.
     :param thesis_budget: whether the runs have the thesis's settings (:func:`is_thesis_budget`).
     :param presets: the presets the runs' configurations start from; named when every run has
-        one ("preset fast: NOT the thesis budget").
+        one ("preset quick: NOT the thesis budget").
     """
     if thesis_budget:
         return "thesis budget"
@@ -436,8 +436,8 @@ def budget_words(
     """The budget of some runs in words that cannot be misread: "thesis settings, 1,000,000
     iterations", "thesis settings, 300,000 of the thesis's 1,000,000 iterations" (every budget
     setting the thesis's but the iterations), otherwise :func:`budget_text` and the iterations
-    ("quick budget: NOT the thesis budget (8,000 iterations)", "preset fast: NOT the thesis
-    budget (6,000 iterations)").
+    ("quick budget: NOT the thesis budget (8,000 iterations)", "preset quick: NOT the thesis
+    budget (2,500 iterations)").
 
     :param budget: the budget's name in the experiment file.
     :param configs: the runs' settings.
