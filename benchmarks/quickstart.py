@@ -9,8 +9,9 @@ the great majority of seeds exactly optimal (issue 11; not a test).
 It runs the quick start's training command, ``train.py --preset quick --seeds 0-7``, in a child
 process with one torch thread, and in the same run the command it replaced
 (``--preset experiments/presets/fast-oh-expected-5k.toml``, a retired preset: 5,000 iterations of
-other settings) as the baseline, each into a temporary folder. It prints for each the wall and CPU seconds (the import and every
-evaluation included, as a user sees it), the seeds optimal at the end and by their best models,
+other settings) as the baseline, each into a temporary folder. It prints for each the wall and
+CPU seconds (the import and every evaluation included, as a user sees it), the seeds optimal at
+the end and by their best models,
 the peak resident memory, then the ratios: the quick start's time over the 60-second target and
 over the baseline's. The machines are noisy (their speed drifts by a quarter within a day), so
 only figures of the same run compare.

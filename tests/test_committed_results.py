@@ -13,6 +13,7 @@ THESIS_TABLES = [table for table in TABLES if table.startswith("table")]
 
 
 @pytest.mark.parametrize("table", TABLES)
+@pytest.mark.slow
 def test_the_report_regenerates_the_committed_tables_exactly(table, tmp_path):
     folder = RESULTS / table
     written = write_report(folder, tmp_path)
@@ -21,6 +22,7 @@ def test_the_report_regenerates_the_committed_tables_exactly(table, tmp_path):
             assert path.read_text() == (folder / "report" / path.name).read_text(), path.name
 
 
+@pytest.mark.slow
 def test_the_summary_of_every_thesis_table_regenerates_exactly(tmp_path):
     """``sb3-sigma report experiments/results/table* --out experiments/results/summary``."""
     written = write_summary([RESULTS / table for table in THESIS_TABLES], tmp_path)

@@ -254,6 +254,7 @@ def _raise_timeout(signum, frame):
     raise _Timeout
 
 
+@pytest.mark.slow
 def test_mutated_problem_files_load_or_raise_dpomdp_error(tmp_path):
     if not SHARED.is_dir():
         pytest.skip(f"the shared problems folder is absent ({SHARED}); nothing to mutate")

@@ -99,6 +99,7 @@ def _adam_trainer(tmp_path, name: str) -> Trainer:
     return Trainer(config, tmp_path / name, seeds=[5, 6])
 
 
+@pytest.mark.slow
 def test_the_trainer_steps_every_adam_at_once_with_the_bits_of_stepping_each(tmp_path, monkeypatch):
     joint = _adam_trainer(tmp_path, "joint")
     for _ in range(40):

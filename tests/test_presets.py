@@ -64,6 +64,7 @@ def test_a_retired_preset_by_its_file_has_exactly_its_old_settings():
     }  # fmt: skip
 
 
+@pytest.mark.slow
 def test_a_retired_preset_by_its_file_trains_its_settings(tmp_path):
     """``train.py --preset experiments/presets/fast.toml``, from the repository's root: its
     settings reach the run's ``config.json`` (the flags given override them)."""
@@ -200,6 +201,7 @@ def test_bad_preset_files_are_refused_naming_the_file(tmp_path, text, fragment):
     assert fragment in str(error.value) and "\n" not in str(error.value)
 
 
+@pytest.mark.slow
 def test_flags_given_override_the_preset(tmp_path):
     settings = {"learning_rate": 0.003, "batch_size": 16, "double_dqn": True, "tau": 0.5,
                 "learner": "sigma", "exploration": "individual-actions"}  # fmt: skip

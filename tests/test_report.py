@@ -377,6 +377,7 @@ def test_budget_labels_cannot_be_misread():
     assert label(thesis, 50, "thesis") == "thesis settings, 1,000,000 iterations, 50 seeds"
 
 
+@pytest.mark.slow
 def test_export_then_regenerate_gives_the_same_tables(known_sweep, tmp_path, capsys):
     out, _ = known_sweep
     export = tmp_path / "results" / "known"
@@ -441,6 +442,7 @@ name = "a-second-in-file"
 """
 
 
+@pytest.mark.slow
 def test_a_summary_puts_the_rows_of_several_folders_in_one_table(known_sweep, tmp_path, capsys):
     out, _ = known_sweep
     another = one_thesis_run(tmp_path / "another", ANOTHER)

@@ -50,6 +50,7 @@ def test_restart_seeds_and_the_choice():
     assert choose_restart([diverged, diverged]) is None
 
 
+@pytest.mark.slow
 def test_the_run_is_its_best_restart_and_each_restart_is_its_seed_alone(tmp_path):
     """Seeds 4 and 5, 3 restarts each: every seed's run folder holds the models and results of
     its restart with the highest final exact value; restart 1 of seed 5 trained the networks
@@ -85,6 +86,7 @@ def test_the_run_is_its_best_restart_and_each_restart_is_its_seed_alone(tmp_path
     assert value == pytest.approx(expected["exact_value"], rel=1e-12)
 
 
+@pytest.mark.slow
 def test_an_interrupted_run_with_restarts_resumes_to_the_same_choice(tmp_path):
     whole = Trainer.create(small(log_dir=str(tmp_path / "a"), restarts=2, seed=1), ["t"])
     whole.train()
@@ -135,6 +137,7 @@ def test_restarts_are_refused_where_they_cannot_work():
     assert parse_fixed(["restarts=1"]) == {"restarts": 1}
 
 
+@pytest.mark.slow
 def test_train_py_with_restarts_prints_the_chosen_runs_and_evaluate_reads_them(tmp_path):
     args = ["--net", "small", "--iterations", "30", "--learning-starts", "20",
             "--buffer-size", "100", "--batch-size", "8", "--eval-interval", "15",

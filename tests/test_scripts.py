@@ -53,6 +53,7 @@ def finished_run(tmp_path_factory):
     return cwd, cwd / "runs" / "tiny", result
 
 
+@pytest.mark.slow
 def test_train_writes_a_complete_run_folder(finished_run):
     cwd, run_dir, result = finished_run
     assert "final mean reward" in result.stdout.strip().splitlines()[-1]
@@ -71,6 +72,7 @@ def test_train_writes_a_complete_run_folder(finished_run):
     assert results["thesis_budget"] is False
 
 
+@pytest.mark.slow
 def test_tensorboard_has_the_monitoring_scalars(finished_run):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -83,6 +85,7 @@ def test_tensorboard_has_the_monitoring_scalars(finished_run):
     assert [e.step for e in events.Scalars("eval/exact_value")] == [100, 200, 300]
 
 
+@pytest.mark.slow
 def test_evaluate_reports_the_saved_policy(finished_run):
     cwd, run_dir, _ = finished_run
     results = json.loads((run_dir / "results.json").read_text())
@@ -98,6 +101,7 @@ def test_evaluate_reports_the_saved_policy(finished_run):
     assert "exact value:" in text and "equilibrium:" in text and "agent 1:" in text
 
 
+@pytest.mark.slow
 def test_best_models_are_those_of_the_evaluation_of_highest_exact_value(finished_run):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -121,6 +125,7 @@ def test_best_models_are_those_of_the_evaluation_of_highest_exact_value(finished
     assert (payload["optimal"], payload["equilibrium"]) == (best["optimal"], best["equilibrium"])
 
 
+@pytest.mark.slow
 def test_an_optimum_given_where_none_is_computable_judges_the_runs(tmp_path):
     # discounted Dec-Tiger has no published optimum, and at h = 4 it is too large to enumerate
     flags = [*TINY, "--horizon", "4", "--discount", "0.9", "--learner", "idqn",
@@ -143,6 +148,7 @@ def test_an_optimum_given_where_none_is_computable_judges_the_runs(tmp_path):
     assert "optimal:      unknown" in text.stdout
 
 
+@pytest.mark.slow
 def test_existing_run_folder_is_never_overwritten(finished_run):
     cwd, run_dir, _ = finished_run
     before = tree_digest(run_dir)
@@ -151,6 +157,7 @@ def test_existing_run_folder_is_never_overwritten(finished_run):
     assert tree_digest(run_dir) == before
 
 
+@pytest.mark.slow
 def test_evaluate_refuses_an_evaluation_too_large_for_memory(finished_run):
     cwd, run_dir, _ = finished_run
     before = tree_digest(run_dir)
@@ -159,6 +166,7 @@ def test_evaluate_refuses_an_evaluation_too_large_for_memory(finished_run):
     assert tree_digest(run_dir) == before
 
 
+@pytest.mark.slow
 def test_evaluate_rejects_missing_incomplete_and_mismatched_runs(finished_run, tmp_path):
     cwd, run_dir, _ = finished_run
     assert_one_line_error(
@@ -209,7 +217,11 @@ def test_evaluate_rejects_missing_incomplete_and_mismatched_runs(finished_run, t
         (["--hidden-sizes", "0,-10,100"], "--hidden-sizes must be at least 0"),
         (["--batch-size", "ten"], "--batch-size: expects an integer"),
         (["--learner", "dqn"], "--learner 'dqn' is not one of idqn, sigma, sigma-delta"),
-        (["--optimum", "5"], "--optimum 5 disagrees with the optimum 5.190812 of dectiger"),
+        pytest.param(  # it solves Dec-Tiger h = 3 first
+            ["--optimum", "5"],
+            "--optimum 5 disagrees with the optimum 5.190812 of dectiger",
+            marks=pytest.mark.slow,
+        ),
         (
             ["--expected-rewards", "--force-policy", "OL,Li,Li"],
             "--expected-rewards cannot be used with --force-policy",
@@ -229,6 +241,7 @@ def test_train_rejects_a_malformed_problem_file(tmp_path):
     assert_one_line_error(result, "bad.dpomdp:3")
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_exactly_the_same_numbers(tmp_path):
     flags = [*TINY, "--iterations", "1200", "--checkpoint-interval", "200", "--seed", "9",
              "--learner", "sigma", "--exploration", "individual-actions"]  # fmt: skip
@@ -286,6 +299,7 @@ def test_train_refuses_a_run_too_large_for_memory_at_once(tmp_path):
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.slow
 def test_divergence_stops_the_run_and_keeps_what_was_written(tmp_path):
     flags = [*TINY, "--iterations", "600", "--checkpoint-interval", "100", "--learning-rate",
              "1e30", "--net", "small", "--name", "boom"]  # fmt: skip

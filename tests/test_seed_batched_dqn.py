@@ -152,6 +152,7 @@ def _stack(parts: list[FixedReplay]) -> FixedReplay:
     [(8, {}), (0, {"loss": "huber"}), (8, {"max_grad_norm": 0.05})],
     ids=["mse", "huber-linear", "clipped"],
 )
+@pytest.mark.slow
 def test_each_seed_trains_exactly_as_a_lone_learner(hidden, settings):
     """K = 4 in one learner vs four lone learners fed the same minibatches, 200 steps."""
     data, data_next = data_for(SEEDS)
@@ -359,6 +360,7 @@ print(os.environ["MKL_CBWR"], all(th.equal(out[k:k + 1], alone[k]) for k in rang
 """
 
 
+@pytest.mark.slow
 def test_importing_the_package_makes_a_seeds_products_independent_of_its_offset():
     """Seed k's slice of stacked weights (3 x 77 floats: odd seeds sit at unaligned offsets)
     gives the bits of the same seed alone, in a process whose environment does not set

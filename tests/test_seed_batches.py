@@ -51,6 +51,7 @@ def trajectory(trainer: Trainer, k: int, iterations: int) -> tuple[list, list, l
         ("idqn", "individual-rules", 3, "small"),
     ],
 )
+@pytest.mark.slow
 def test_a_seed_trains_alike_alone_and_inside_a_batch(tmp_path, learner, exploration, horizon, net):
     """Issue 9's independence test: seed 3 alone and seed 3 inside seeds 0-7 take the same
     actions and greedy rules for 500 iterations after learning starts; their losses agree to
@@ -75,6 +76,7 @@ def test_a_seed_trains_alike_alone_and_inside_a_batch(tmp_path, learner, explora
                 np.testing.assert_array_equal(rule_alone, rule_together)
 
 
+@pytest.mark.slow
 def test_a_diverged_seed_stops_alone_and_the_others_finish_as_alone(tmp_path):
     config = small(iterations=120, eval_interval=40, log_dir=str(tmp_path))
     lone = Trainer.create(
@@ -137,6 +139,7 @@ def saved_learners(folder) -> list[tuple[dict, dict]]:
 
 
 @pytest.mark.parametrize("net, sparse_inputs", [("small", "auto"), ("large", "off")])
+@pytest.mark.slow
 def test_forced_starts_train_in_a_batch_as_alone(tmp_path, net, sparse_inputs):
     """Table 9.3's forced starts in one batch: the seeds' forcing phases end at different
     iterations, each restarts its own memory and waits for its own learning_starts while the
@@ -192,6 +195,7 @@ BATCH = [*TINY, "--iterations", "400", "--checkpoint-interval", "100", "--learne
          "--exploration", "individual-rules", "--net", "small"]  # fmt: skip
 
 
+@pytest.mark.slow
 def test_a_killed_batch_resumes_to_each_seed_alone(tmp_path):
     """Each seed's folder of a batch matches its lone run, also after SIGKILL and --resume."""
     lone = [
@@ -260,9 +264,10 @@ def test_a_killed_batch_resumes_to_each_seed_alone(tmp_path):
     [
         (["--seeds", "0-1", "--seed", "3"], "--seed and --seeds"),
         (["--seeds", "1,1"], "twice"),
-        (
+        pytest.param(
             ["--seeds", "0-1", "--force-policy", "OL,OL,OL", "--optimizer", "adam"],
             "one seed per process",
+            marks=pytest.mark.slow,  # it builds the learners first
         ),
         (["--seeds", "0-1", "--device", "gpu"], "--device"),
     ],
@@ -273,6 +278,7 @@ def test_train_rejects_impossible_batches(tmp_path, flags, fragment):
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
 
 
+@pytest.mark.slow
 def test_evaluate_points_from_a_batch_folder_to_its_seeds(tmp_path):
     Trainer.create(small(iterations=60, log_dir=str(tmp_path), name="b"), ["t"], seeds=[0, 1])
     result = run("evaluate.py", tmp_path / "b-seeds0-1", cwd=tmp_path, check=False)

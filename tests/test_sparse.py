@@ -178,6 +178,7 @@ def test_dense_stored_contexts_are_copied_whole_once_per_distinct_context(stocha
     assert sum(memory.sparse_inputs(layout, d, 0.5) is not None for d in draws) >= 15
 
 
+@pytest.mark.slow
 def test_sparse_training_on_dense_stored_contexts_gives_the_dense_numbers(stochastic):
     memory, layouts = stochastic
     dense, sparse = (chain(memory, layouts, mode, i=0) for mode in ("off", "on"))
@@ -189,6 +190,7 @@ def test_sparse_training_on_dense_stored_contexts_gives_the_dense_numbers(stocha
 
 
 @pytest.mark.parametrize("hidden", [0, 16])
+@pytest.mark.slow
 def test_sparse_training_gives_the_dense_numbers(memory, run, hidden):
     _, layouts = run
     dense, sparse = (chain(memory, layouts, mode, hidden=hidden) for mode in ("off", "on"))
@@ -364,6 +366,7 @@ def test_lazy_rmsprop_refuses_what_it_cannot_do_exactly():
         LazyRMSprop([row_major], lazy=[row_major])
 
 
+@pytest.mark.slow
 def test_a_seed_does_not_depend_on_its_companions_on_the_sparse_path(run):
     source, layouts = run
     rng = np.random.default_rng(2)

@@ -179,9 +179,7 @@ def test_the_progress_line_names_the_budget_as_the_report_does(tmp_path):
     )
     presets = plan_sweep(load_experiment(path), tmp_path / "presets", seeds=1)
     assert presets.presets == ["idqn", "sigma"]
-    assert presets.label == (
-        "row [presets idqn, sigma: NOT the thesis budget (6,000 iterations)]"
-    )
+    assert presets.label == "row [presets idqn, sigma: NOT the thesis budget (6,000 iterations)]"
 
 
 def test_a_run_made_before_a_setting_existed_counts_as_that_settings_default(tmp_path):
@@ -325,6 +323,7 @@ def test_bad_sweep_arguments_give_one_line(tmp_path, capsys, args, fragment):
 # --- end to end ---------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_interrupted_sweep_resumes_without_repeating_work(tmp_path):
     configurations = (
         '[[configuration]]\nname = "short"\n\n'
@@ -392,6 +391,7 @@ def test_interrupted_sweep_resumes_without_repeating_work(tmp_path):
     assert (out / "report" / "curves-long.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_sigterm_stops_the_sweep_and_its_runs(tmp_path):
     configurations = (
         '[[configuration]]\nname = "long"\niterations = 5000\ncheckpoint-interval = 50\n'
@@ -417,6 +417,7 @@ def test_sigterm_stops_the_sweep_and_its_runs(tmp_path):
     assert not list(out.glob("*/results.json"))
 
 
+@pytest.mark.slow
 def test_a_failing_run_is_recorded_while_the_others_finish(tmp_path):
     configurations = (
         '[[configuration]]\nname = "good"\n\n'
@@ -443,6 +444,7 @@ def test_a_failing_run_is_recorded_while_the_others_finish(tmp_path):
     assert manifest(out)["runs"]["broken-s0"]["attempts"] == 2
 
 
+@pytest.mark.slow
 def test_sweep_runs_from_a_non_editable_install(tmp_path):
     """``pip install .`` (no checkout beside the package): every run is ``python -m
     sb3_sigma.train``."""
@@ -480,6 +482,7 @@ def test_sweep_runs_from_a_non_editable_install(tmp_path):
     assert (run_dir / "command.txt").read_text().startswith("python -m sb3_sigma.train ")
 
 
+@pytest.mark.slow
 def test_dask_sweep_runs_on_a_local_scheduler(tmp_path):
     distributed = pytest.importorskip("distributed")
     experiment = write_experiment(tmp_path, '[[configuration]]\nname = "a"\n', seeds=2)
@@ -580,6 +583,7 @@ def two_sweeps(tmp_path_factory):
     return {**outs, "experiment": experiment}
 
 
+@pytest.mark.slow
 def test_a_batch_of_seeds_writes_each_run_as_alone(two_sweeps):
     batched, alone = two_sweeps["batched"], two_sweeps["alone"]
     batch = batched / "a-seeds0-1"
@@ -637,6 +641,7 @@ def _killed(config_flags: list[str], seeds: list[int], iterations: int) -> Path:
     return trainer.folder.path
 
 
+@pytest.mark.slow
 def test_a_restart_skips_finished_seeds_and_resumes_batches_as_they_are(tmp_path, two_sweeps):
     out = tmp_path / "out"
     shutil.copytree(two_sweeps["batched"], out)  # seeds 0 and 1 finished, in one batch
@@ -689,6 +694,7 @@ def _tree(folder: Path) -> dict[str, bytes]:
     }
 
 
+@pytest.mark.slow
 def test_a_sweep_on_a_fresh_clone_continues_from_the_committed_export(tmp_path, two_sweeps):
     """Sessions that share only the repository: one exports seeds 0-1; the next, in an empty
     sweep folder, copies them in with --from-export, runs seed 2 alone and exports all three."""

@@ -162,6 +162,7 @@ def test_forced_policy_names_and_abbreviations():
         parse_forced_policy(problem, ["OL", "fly", "Li"])
 
 
+@pytest.mark.slow
 def test_forcing_phase_reaches_the_forced_policy_then_learns(tmp_path):
     config = small(
         learner="sigma-delta", exploration="sequenced", net="small",
@@ -335,6 +336,7 @@ def test_rmsprop_alpha_reaches_every_optimizer(tmp_path):
     assert not th.equal(runs[0.99], runs[0.9])
 
 
+@pytest.mark.slow
 def test_new_options_resume_bit_for_bit(tmp_path):
     """A run with every option of the tuner, checkpointed halfway and restored into a new
     trainer, ends with the networks of the run that never stopped."""

@@ -163,6 +163,7 @@ def test_the_default_study_folder_names_the_problems_and_the_learner(tmp_path, m
     assert not (tmp_path / "tunes").exists()  # nothing is written before the study starts
 
 
+@pytest.mark.slow
 def test_a_study_of_several_problems_trains_each_in_turn_and_writes_one_preset(tmp_path):
     fixture = ROOT / "tests" / "fixtures" / "minimal.dpomdp"
     out = tmp_path / "tune"
@@ -265,6 +266,7 @@ def test_enqueue_turns_a_preset_into_the_params_of_a_trial_that_trains_it():
         preset_params(type(preset)("uneven", "", uneven), setup.base, search_space(setup.fixed))
 
 
+@pytest.mark.slow
 def test_an_enqueued_preset_is_the_first_trial_once_per_study(tmp_path):
     preset = tmp_path / "start.toml"
     preset.write_text(
@@ -349,6 +351,7 @@ def interrupt_tune(
     return process.returncode, "".join(seen), stderr
 
 
+@pytest.mark.slow
 def test_interrupted_study_resumes_and_writes_a_preset_train_py_runs(tmp_path):
     out = tmp_path / "tune"
     flags = [*TINY, "--trials", "3", "--out", out]
@@ -425,6 +428,7 @@ print(" ".join(str(study.ask().number) for _ in range(int(sys.argv[3]))))
 """
 
 
+@pytest.mark.slow
 def test_workers_asking_at_once_never_get_the_same_waiting_trial(tmp_path):
     """Two processes that ask the tune's SQLite storage for trials at the same moment each get
     other enqueued trials (before ``BEGIN IMMEDIATE`` two ``--jobs`` workers could both take
@@ -448,6 +452,7 @@ def test_workers_asking_at_once_never_get_the_same_waiting_trial(tmp_path):
     assert sorted(taken[0] + taken[1]) == list(range(80))  # 40 enqueued, then 40 new ones
 
 
+@pytest.mark.slow
 def test_jobs_workers_share_the_study_and_sigint_stops_a_background_tune(tmp_path):
     """``--jobs 2`` started as a shell script's background job (SIGINT ignored): SIGINT to the
     tune stops both workers' trials as Ctrl-C does, and a rerun finishes the study. The parent
@@ -485,6 +490,7 @@ def test_jobs_workers_share_the_study_and_sigint_stops_a_background_tune(tmp_pat
     assert (out / "tuned.toml").is_file()
 
 
+@pytest.mark.slow
 def test_a_trial_below_the_median_is_pruned(tmp_path):
     out = tmp_path / "tune"
     flags = [*TINY, "--trials", "2", "--out", out, "--startup-trials", "1", "--pruner",
@@ -505,6 +511,7 @@ def test_a_trial_below_the_median_is_pruned(tmp_path):
     assert not (out / "tuned.toml").exists()  # no complete trial of this tune: no preset
 
 
+@pytest.mark.slow
 def test_one_line_errors(tmp_path):
     unknown = run_tune(*TINY, "--trials", "1", "--out", tmp_path / "a", "--set", "lerning_rate=1",
                        cwd=tmp_path)  # fmt: skip
