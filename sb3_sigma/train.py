@@ -38,7 +38,8 @@ def build_parser(prog: str = PROG) -> ArgumentParser:
     parser.add_argument(
         "--preset", metavar="NAME", default=None,
         help="start from a preset's settings (flags given override them): "
-        f"{', '.join(presets.available())}, or a .toml file (sb3-sigma tune writes them)",
+        f"{', '.join(presets.available())} (sb3-sigma presets describes them), or a .toml file "
+        "(sb3-sigma tune writes them; the retired presets are experiments/presets/*.toml)",
     )  # fmt: skip
     parser.add_argument(
         "--resume", metavar="RUN_DIR", default=None,
