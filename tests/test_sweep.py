@@ -103,12 +103,14 @@ def test_every_thesis_experiment_plans_under_both_budgets(tmp_path, name, config
         assert "not the thesis budget" in spec.record["note"].lower()
 
 
-def test_the_presets_experiment_plans_each_preset_unchanged(tmp_path):
+def test_the_presets_experiment_plans_each_preset_unchanged(tmp_path, monkeypatch):
     """experiments/presets.toml: every configuration ``<preset>-<problem>`` is its preset's
     settings on its problem, valid at its horizon (the h = 4 rows set four hidden sizes and their
-    own budget)."""
-    from sb3_sigma.learning.presets import available, load_preset
+    own budget); it is named as its preset was when it ran, and names a retired preset by its
+    file (from the repository's root, as the file is run)."""
+    from sb3_sigma.learning.presets import RETIRED_DIR, load_preset
 
+    monkeypatch.chdir(ROOT)
     experiment = load_experiment(EXPERIMENTS / "presets.toml")
     plan = plan_sweep(experiment, tmp_path, seeds=1)
     h4_budget = {"hidden_sizes", "iterations", "eval_interval"}
@@ -117,9 +119,13 @@ def test_the_presets_experiment_plans_each_preset_unchanged(tmp_path):
            "fast-oh-expected-dectiger-h4": h4_budget,
            "quick-dectiger-h4": h4_budget}  # fmt: skip
     for c in experiment.configurations:
-        name = max((p for p in available() if c.name.startswith(f"{p}-")), key=len)
+        preset = load_preset(c.preset)
+        assert c.name.startswith(f"{preset.found.get('formerly', preset.name)}-"), c.name
+        retired = RETIRED_DIR / f"{preset.name}.toml"
+        assert c.preset == (f"experiments/presets/{preset.name}.toml" if retired.is_file()
+                            else preset.name), c.name  # fmt: skip
         config = plan.configs[f"{c.name}-s0"].validate()
-        kept = {k: v for k, v in load_preset(name).settings.items() if k not in own.get(c.name, ())}
+        kept = {k: v for k, v in preset.settings.items() if k not in own.get(c.name, ())}
         assert {k: getattr(config, k) for k in kept} == kept, c.name
     h4 = plan.configs["fast-dectiger-h4-oh-s0"]
     assert (h4.horizon, h4.statistic, h4.hidden_sizes) == (4, "oh", [16, 16, 16, 16])
@@ -168,14 +174,12 @@ def test_the_progress_line_names_the_budget_as_the_report_does(tmp_path):
     quick = plan_sweep(experiment, tmp_path / "quick", seeds=1, budget="quick")
     assert quick.label == "row [quick budget: NOT the thesis budget (8,000 iterations)]"
     path.write_text(
-        'experiment = "row"\nseeds = 1\n[settings]\npreset = "fast"\n'
-        '[[configuration]]\nname = "a"\n[[configuration]]\nname = "b"\npreset = "fast-idqn"\n'
+        'experiment = "row"\nseeds = 1\n[settings]\npreset = "idqn"\n'
+        '[[configuration]]\nname = "a"\n[[configuration]]\nname = "b"\npreset = "sigma"\n'
     )
     presets = plan_sweep(load_experiment(path), tmp_path / "presets", seeds=1)
-    assert presets.presets == ["fast", "fast-idqn"]
-    assert presets.label == (
-        "row [presets fast, fast-idqn: NOT the thesis budget (6,000 iterations)]"
-    )
+    assert presets.presets == ["idqn", "sigma"]
+    assert presets.label == "row [presets idqn, sigma: NOT the thesis budget (6,000 iterations)]"
 
 
 def test_a_run_made_before_a_setting_existed_counts_as_that_settings_default(tmp_path):
@@ -319,6 +323,7 @@ def test_bad_sweep_arguments_give_one_line(tmp_path, capsys, args, fragment):
 # --- end to end ---------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_interrupted_sweep_resumes_without_repeating_work(tmp_path):
     configurations = (
         '[[configuration]]\nname = "short"\n\n'
@@ -386,6 +391,7 @@ def test_interrupted_sweep_resumes_without_repeating_work(tmp_path):
     assert (out / "report" / "curves-long.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_sigterm_stops_the_sweep_and_its_runs(tmp_path):
     configurations = (
         '[[configuration]]\nname = "long"\niterations = 5000\ncheckpoint-interval = 50\n'
@@ -411,6 +417,7 @@ def test_sigterm_stops_the_sweep_and_its_runs(tmp_path):
     assert not list(out.glob("*/results.json"))
 
 
+@pytest.mark.slow
 def test_a_failing_run_is_recorded_while_the_others_finish(tmp_path):
     configurations = (
         '[[configuration]]\nname = "good"\n\n'
@@ -437,6 +444,7 @@ def test_a_failing_run_is_recorded_while_the_others_finish(tmp_path):
     assert manifest(out)["runs"]["broken-s0"]["attempts"] == 2
 
 
+@pytest.mark.slow
 def test_sweep_runs_from_a_non_editable_install(tmp_path):
     """``pip install .`` (no checkout beside the package): every run is ``python -m
     sb3_sigma.train``."""
@@ -474,6 +482,7 @@ def test_sweep_runs_from_a_non_editable_install(tmp_path):
     assert (run_dir / "command.txt").read_text().startswith("python -m sb3_sigma.train ")
 
 
+@pytest.mark.slow
 def test_dask_sweep_runs_on_a_local_scheduler(tmp_path):
     distributed = pytest.importorskip("distributed")
     experiment = write_experiment(tmp_path, '[[configuration]]\nname = "a"\n', seeds=2)
@@ -574,6 +583,7 @@ def two_sweeps(tmp_path_factory):
     return {**outs, "experiment": experiment}
 
 
+@pytest.mark.slow
 def test_a_batch_of_seeds_writes_each_run_as_alone(two_sweeps):
     batched, alone = two_sweeps["batched"], two_sweeps["alone"]
     batch = batched / "a-seeds0-1"
@@ -631,6 +641,7 @@ def _killed(config_flags: list[str], seeds: list[int], iterations: int) -> Path:
     return trainer.folder.path
 
 
+@pytest.mark.slow
 def test_a_restart_skips_finished_seeds_and_resumes_batches_as_they_are(tmp_path, two_sweeps):
     out = tmp_path / "out"
     shutil.copytree(two_sweeps["batched"], out)  # seeds 0 and 1 finished, in one batch
@@ -683,6 +694,7 @@ def _tree(folder: Path) -> dict[str, bytes]:
     }
 
 
+@pytest.mark.slow
 def test_a_sweep_on_a_fresh_clone_continues_from_the_committed_export(tmp_path, two_sweeps):
     """Machines that share only the repository: one exports seeds 0-1; the next, in an empty
     sweep folder, copies them in with --from-export, runs seed 2 alone and exports all three."""

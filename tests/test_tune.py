@@ -163,6 +163,7 @@ def test_the_default_study_folder_names_the_problems_and_the_learner(tmp_path, m
     assert not (tmp_path / "tunes").exists()  # nothing is written before the study starts
 
 
+@pytest.mark.slow
 def test_a_study_of_several_problems_trains_each_in_turn_and_writes_one_preset(tmp_path):
     fixture = ROOT / "tests" / "fixtures" / "minimal.dpomdp"
     out = tmp_path / "tune"
@@ -218,7 +219,10 @@ def test_enqueue_turns_a_preset_into_the_params_of_a_trial_that_trains_it():
     flags = ["tune", "--learner", "sigma-delta", "--statistic", "oh", "--trials", "1",
              "--seeds-per-trial", "2", "--iterations", "10000", "--set",
              "final_eval_episodes=1000", "--set", "learning_rate_final=0"]  # fmt: skip
-    setup = prepare(build_parser().parse_args([*flags, "--enqueue", "fast-oh-10k-tuned"]))
+    from sb3_sigma.learning.presets import RETIRED_DIR
+
+    tuned = str(RETIRED_DIR / "fast-oh-10k-tuned.toml")  # a retired preset, given by its file
+    setup = prepare(build_parser().parse_args([*flags, "--enqueue", tuned]))
     ((name, params),) = setup.enqueued
     assert name == "fast-oh-10k-tuned"
     assert params == {  # trial 20 of the study that found it
@@ -228,28 +232,33 @@ def test_enqueue_turns_a_preset_into_the_params_of_a_trial_that_trains_it():
         "exploration_fraction": 0.1, "loss": "mse", "optimizer": "rmsprop", "double_dqn": True,
         "hidden_size": 64,
     }  # fmt: skip
-    preset = load_preset("fast-oh-10k-tuned")
+    preset = load_preset(tuned)
     settings = effective_settings(setup.base, params)
     assert {k: settings[k] for k in preset.settings if k != "eval_interval"} == {
         k: v for k, v in preset.settings.items() if k != "eval_interval"
     }  # the trial trains the preset (the study's 20 evaluations are every 500 too)
     errors = {
-        "fast-oh-10k-tuned": (flags[:-2], "learning_rate_final=0.0 where this study's trials "
-                              "have None; give the study --set learning_rate_final=0.0"),
-        "fast": (flags, "statistic='aoh' where this study's trials have 'oh'; give the study "
-                 "--statistic aoh"),
+        tuned: (flags[:-2], "learning_rate_final=0.0 where this study's trials have None; "
+                "give the study --set learning_rate_final=0.0"),
+        str(RETIRED_DIR / "fast.toml"): (flags, "statistic='aoh' where this study's trials have "
+                                         "'oh'; give the study --statistic aoh"),
         "thesis": ([*flags[:-4], "--statistic", "aoh", "--set", "final_eval_episodes=10000"],
                    "its batch_size 50 is outside the search space ((16, 32, 64)); give the "
                    "study --set batch_size=50"),
-        "fast-oh": (flags, "learning_rate_final=None where this study's trials have 0.0; "
-                    "drop the study's --set learning_rate_final"),
+        str(RETIRED_DIR / "fast-oh.toml"): (flags, "learning_rate_final=None where this study's "
+                                            "trials have 0.0; drop the study's --set "
+                                            "learning_rate_final"),
         "no-such-preset": (flags, "--enqueue 'no-such-preset' is not a preset"),
+        "fast-oh-expected": (flags, "--enqueue 'fast-oh-expected' is the former name of preset "
+                             "'sigma-delta'; use --enqueue sigma-delta"),
+        "fast-oh-10k-tuned": (flags, "--enqueue 'fast-oh-10k-tuned' is a retired preset; give "
+                              "its file, --enqueue "),
     }  # fmt: skip
     for preset_name, (given, message) in errors.items():
         with pytest.raises(ConfigError) as error:
             prepare(build_parser().parse_args([*given, "--enqueue", preset_name]))
         assert message in str(error.value)
-    sizes = [*flags, "--set", "hidden_sizes=16,16,16", "--enqueue", "fast-oh-10k-tuned"]
+    sizes = [*flags, "--set", "hidden_sizes=16,16,16", "--enqueue", tuned]
     with pytest.raises(ConfigError, match="hidden_sizes=16,16,16 to the study|64,64,64"):
         prepare(build_parser().parse_args(sizes))
     uneven = preset.settings | {"hidden_sizes": [64, 16, 64], "learning_rate_final": 0.0}
@@ -257,6 +266,7 @@ def test_enqueue_turns_a_preset_into_the_params_of_a_trial_that_trains_it():
         preset_params(type(preset)("uneven", "", uneven), setup.base, search_space(setup.fixed))
 
 
+@pytest.mark.slow
 def test_an_enqueued_preset_is_the_first_trial_once_per_study(tmp_path):
     preset = tmp_path / "start.toml"
     preset.write_text(
@@ -341,6 +351,7 @@ def interrupt_tune(
     return process.returncode, "".join(seen), stderr
 
 
+@pytest.mark.slow
 def test_interrupted_study_resumes_and_writes_a_preset_train_py_runs(tmp_path):
     out = tmp_path / "tune"
     flags = [*TINY, "--trials", "3", "--out", out]
@@ -417,6 +428,7 @@ print(" ".join(str(study.ask().number) for _ in range(int(sys.argv[3]))))
 """
 
 
+@pytest.mark.slow
 def test_workers_asking_at_once_never_get_the_same_waiting_trial(tmp_path):
     """Two processes that ask the tune's SQLite storage for trials at the same moment each get
     other enqueued trials (before ``BEGIN IMMEDIATE`` two ``--jobs`` workers could both take
@@ -440,6 +452,7 @@ def test_workers_asking_at_once_never_get_the_same_waiting_trial(tmp_path):
     assert sorted(taken[0] + taken[1]) == list(range(80))  # 40 enqueued, then 40 new ones
 
 
+@pytest.mark.slow
 def test_jobs_workers_share_the_study_and_sigint_stops_a_background_tune(tmp_path):
     """``--jobs 2`` started as a shell script's background job (SIGINT ignored): SIGINT to the
     tune stops both workers' trials as Ctrl-C does, and a rerun finishes the study. The parent
@@ -477,6 +490,7 @@ def test_jobs_workers_share_the_study_and_sigint_stops_a_background_tune(tmp_pat
     assert (out / "tuned.toml").is_file()
 
 
+@pytest.mark.slow
 def test_a_trial_below_the_median_is_pruned(tmp_path):
     out = tmp_path / "tune"
     flags = [*TINY, "--trials", "2", "--out", out, "--startup-trials", "1", "--pruner",
@@ -497,6 +511,7 @@ def test_a_trial_below_the_median_is_pruned(tmp_path):
     assert not (out / "tuned.toml").exists()  # no complete trial of this tune: no preset
 
 
+@pytest.mark.slow
 def test_one_line_errors(tmp_path):
     unknown = run_tune(*TINY, "--trials", "1", "--out", tmp_path / "a", "--set", "lerning_rate=1",
                        cwd=tmp_path)  # fmt: skip
