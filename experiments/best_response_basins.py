@@ -1,7 +1,7 @@
 """Where plain alternating best responses end, from random deterministic joint policies (not a
 test, not a learner): how wide each equilibrium's basin is, exactly.
 
-    python experiments/best_response_basins.py ../shared/problems/2generals.dpomdp --horizon 3
+    python experiments/best_response_basins.py problems/2generals.dpomdp --horizon 3
 
 From each of ``--starts`` random deterministic joint policies (every agent a random action after
 every AOH, drawn from ``--seed``), the agents take turns, 0, 1, ..., replacing their policy by an

@@ -133,6 +133,22 @@ def test_unknown_problem_is_one_line_error():
     assert "no-such-problem" in line
 
 
+def test_a_missing_madp_file_says_where_to_put_it(tmp_path):
+    """MADP's files are not in the repository: a missing ``problems/NAME.dpomdp`` says to put it
+    in ``problems/`` (or make that a link), in one line."""
+    from sb3_sigma.core.problems import load_problem
+    from sb3_sigma.errors import ProblemError
+
+    line = assert_one_line_error(sb3_sigma("info", "problems/no-such-problem.dpomdp"))
+    assert "no problem file problems/no-such-problem.dpomdp" in line
+    assert "put no-such-problem.dpomdp in problems/ (or make problems a link" in line
+    assert "docs/problems.md" in line
+    with pytest.raises(ProblemError, match=f"put 2generals.dpomdp in {tmp_path}/problems/ "):
+        load_problem(tmp_path / "problems" / "2generals.dpomdp")
+    with pytest.raises(ProblemError, match="give a built-in name or the path of a .dpomdp file"):
+        load_problem(tmp_path / "elsewhere" / "2generals.dpomdp")
+
+
 def test_too_large_enumeration_fails_fast():
     start = time.perf_counter()
     line = assert_one_line_error(sb3_sigma("solve", "dectiger", "--horizon", "6", timeout=60))

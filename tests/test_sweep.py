@@ -4,6 +4,7 @@ import fcntl
 import io
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -25,12 +26,17 @@ from sb3_sigma.experiments.sweep import (
     plan_batches,
     plan_sweep,
 )
+from sb3_sigma.experiments.sweep.export import import_finished
+from sb3_sigma.experiments.sweep.plan import changed_settings
 from sb3_sigma.experiments.sweep.progress import _progress_counts
 from sb3_sigma.learning.config import to_arguments
 from sb3_sigma.learning.runs import RunFolder
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = ROOT / "experiments"
+#: MADP's problem files beside the checkout (../shared/problems), which the repository's
+#: ``problems/`` stands for in these tests.
+SHARED_PROBLEMS = ROOT.parent / "shared" / "problems"
 TINY = """
 problem = "dectiger"
 horizon = 2
@@ -131,6 +137,89 @@ def test_the_presets_experiment_plans_each_preset_unchanged(tmp_path, monkeypatc
     assert (h4.horizon, h4.statistic, h4.hidden_sizes) == (4, "oh", [16, 16, 16, 16])
     h4 = plan.configs["fast-oh-3problems-dectiger-h4-s0"]
     assert (h4.horizon, h4.hidden_sizes, h4.iterations) == (4, [64, 64, 64, 64], 100_000)
+
+
+def test_experiment_files_name_madp_problems_inside_the_repository():
+    """Every problem an experiment file (or the copy kept with its results) names is a built-in or
+    ``problems/NAME.dpomdp``: MADP's files, in the repository's ``problems/``, never committed."""
+    files = [*EXPERIMENTS.glob("*.toml"), *EXPERIMENTS.glob("results/*/experiment.toml")]
+    named = set()
+    for path in files:
+        experiment = load_experiment(path)
+        tables = [experiment.settings, *experiment.budgets.values()]
+        tables += [configuration.settings for configuration in experiment.configurations]
+        named |= {table["problem"] for table in tables if "problem" in table}
+    assert {"problems/2generals.dpomdp", "problems/dectiger_skewed.dpomdp"} <= named
+    for problem in named:
+        assert problem == "dectiger" or re.fullmatch(r"problems/[\w.-]+\.dpomdp", problem), problem
+    try:
+        ignored = subprocess.run(
+            ["git", "check-ignore", "problems"], cwd=ROOT, capture_output=True, text=True,
+            timeout=60,
+        )  # fmt: skip
+    except OSError:
+        pytest.skip("no git here")
+    if "not a git repository" in ignored.stderr:
+        pytest.skip("not a git checkout")
+    assert ignored.stdout.split() == ["problems"], ignored.stderr  # a folder or a link
+
+
+def test_the_presets_export_continues_where_problems_links_to_madps_files(tmp_path, monkeypatch):
+    """A checkout whose ``problems`` is a link to MADP's files plans experiments/presets.toml on
+    those files, and every committed run of experiments/results/presets was made with the
+    settings it plans: --from-export copies them in (here the MADP problems' 100 runs)."""
+    if not (SHARED_PROBLEMS / "2generals.dpomdp").is_file():
+        pytest.skip(f"MADP's problem files are not beside the checkout ({SHARED_PROBLEMS})")
+    checkout = tmp_path / "checkout"
+    checkout.mkdir()
+    (checkout / "experiments").symlink_to(EXPERIMENTS)
+    (checkout / "problems").symlink_to(SHARED_PROBLEMS)
+    monkeypatch.chdir(checkout)
+    experiment = load_experiment("experiments/presets.toml")
+    export = EXPERIMENTS / "results" / "presets"
+    plan = plan_sweep(experiment, tmp_path / "out")
+    assert not [spec.name for spec in plan.runs if changed_settings(plan, spec, export / spec.name)]
+    madp = ["2generals", "dectiger_skewed"]
+    plan = plan_sweep(experiment, tmp_path / "out", only=[f"fast-{name}" for name in madp])
+    files = {plan.configs[spec.name].problem for spec in plan.runs}
+    assert files == {str((SHARED_PROBLEMS / f"{name}.dpomdp").resolve()) for name in madp}
+    imported = import_finished(plan, export)
+    assert len(imported) == 100 and all(Path(spec.run_dir, "results.json").is_file()
+                                        for spec in plan.runs)  # fmt: skip
+
+
+def test_a_run_is_made_on_its_problem_file_wherever_the_file_was_read(tmp_path, monkeypatch):
+    """A run records the absolute path it read its problem file from: the same file elsewhere
+    (another checkout's problems/, a machine whose path is not here) is the same problem; another
+    name, other bytes or a built-in is not."""
+    monkeypatch.chdir(tmp_path)
+    here = tmp_path / "problems" / "minimal.dpomdp"
+    here.parent.mkdir()
+    shutil.copyfile(ROOT / "tests" / "fixtures" / "minimal.dpomdp", here)
+    configuration = '[[configuration]]\nname = "a"\nproblem = "problems/minimal.dpomdp"\n'
+    plan = plan_sweep(load_experiment(write_experiment(tmp_path, configuration)), "out", seeds=1)
+    assert plan.configs["a-s0"].problem == str(here.resolve())
+    run_dir = Path(plan.runs[0].run_dir)
+    run_dir.mkdir(parents=True)
+    copy = tmp_path / "elsewhere" / "minimal.dpomdp"
+    copy.parent.mkdir()
+    copy.write_bytes(here.read_bytes())
+    other = tmp_path / "other" / "minimal.dpomdp"
+    other.parent.mkdir()
+    other.write_text(here.read_text().replace("discount: 0.95", "discount: 0.9"))
+    assert other.read_text() != here.read_text()
+
+    def recorded(problem: str) -> None:
+        (run_dir / "config.json").write_text(json.dumps({**plan.configs["a-s0"].to_dict(),
+                                                         "problem": problem}))  # fmt: skip
+
+    for same in (str(here), str(copy), "/on/another/machine/problems/minimal.dpomdp"):
+        recorded(same)
+        check_consistent(plan)
+    for different in (str(other), "/on/another/machine/problems/relay4.dpomdp", "dectiger"):
+        recorded(different)
+        with pytest.raises(SweepError, match=f"problem '{re.escape(different)}' -> "):
+            check_consistent(plan)
 
 
 def test_forced_starts_cover_the_five_policies_of_section_9_4(tmp_path):

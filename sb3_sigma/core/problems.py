@@ -54,6 +54,9 @@ def dectiger(discount: float = 1.0) -> DecPOMDP:
 
 
 BUILT_IN = {"dectiger": dectiger}
+#: The folder at the repository's root that holds MADP's ``.dpomdp`` files (not part of the
+#: repository; a folder or a link to one): experiment files name them ``problems/NAME.dpomdp``.
+PROBLEMS_DIR = "problems"
 
 
 def load_problem(
@@ -67,12 +70,19 @@ def load_problem(
     :param strict: reject out-of-range entries and distributions that do not sum to 1; with
         ``False`` they are skipped or renormalised with a warning (:mod:`sb3_sigma.core.dpomdp`).
     :raises DpomdpError: a malformed file, naming file, line, what was found and what was expected.
-    :raises ProblemError: neither a built-in name nor an existing file.
+    :raises ProblemError: neither a built-in name nor an existing file; a missing file of
+        :data:`PROBLEMS_DIR` says where MADP's files go.
     """
     key = str(name_or_path)
     if key in BUILT_IN:
         return BUILT_IN[key]().with_discount(discount)
     path = Path(key)
+    if not path.is_file() and path.parent.name == PROBLEMS_DIR:
+        raise ProblemError(
+            f"no problem file {key}: MADP's problem files are not part of the repository; put "
+            f"{path.name} in {path.parent}/ (or make {PROBLEMS_DIR} a link to the folder of "
+            "your copy), see docs/problems.md"
+        )
     if not path.is_file():
         raise ProblemError(
             f"no problem {key!r}: not a built-in ({', '.join(BUILT_IN)}) and no such file; "

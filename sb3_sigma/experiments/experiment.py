@@ -3,10 +3,10 @@
 An experiment file (TOML, ``experiments/table9.1.toml``) names the thesis table it reproduces,
 the seeds, the run settings shared by every configuration (``[settings]``), optional budgets of
 its own (``[budget.NAME]``), and one ``[[configuration]]`` per column of the thesis's table with
-the thesis's numbers beside it (SPEC section 6). Every file has the budgets of
-``sb3_sigma/experiments/budgets.toml``: ``thesis`` (the ``train.py`` defaults) and ``quick``; a
-file's own ``[budget.NAME]`` replaces a shared one of that name, or, with ``extends = "quick"``,
-adds its settings to that shared budget. Keys are ``train.py`` flags
+the thesis's numbers beside it (the experiments of thesis chapters 6-9). Every file has the
+budgets of ``sb3_sigma/experiments/budgets.toml``: ``thesis`` (the ``train.py`` defaults) and
+``quick``; a file's own ``[budget.NAME]`` replaces a shared one of that name, or, with
+``extends = "quick"``, adds its settings to that shared budget. Keys are ``train.py`` flags
 without the dashes (``learning-rate`` or ``learning_rate``), checked against the one schema of run
 settings (:mod:`sb3_sigma.learning.config`); precedence, lowest first: ``[settings]``, the
 configuration, the budget, ``--set KEY=VALUE`` on the command line. Any of these tables may say
@@ -60,7 +60,7 @@ NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 @dataclass(frozen=True)
 class ThesisResult:
-    """The thesis's numbers for one configuration (SPEC section 6).
+    """The thesis's numbers for one configuration (thesis chapters 6-9).
 
     :param mean: mean final reward over the runs.
     :param std: its standard deviation over the runs.
@@ -356,7 +356,9 @@ def run_config(settings: dict[str, Any], where: str) -> RunConfig:
 
 
 def _absolute_problem(settings: dict[str, Any]) -> dict[str, Any]:
-    """Problem files by absolute path: runs may start in another folder or on another machine."""
+    """Problem files by absolute path: runs may start in another folder or on another machine. A
+    relative path is read from the current folder, the repository's root, where experiment files
+    name MADP's files ``problems/NAME.dpomdp`` (:data:`~sb3_sigma.core.problems.PROBLEMS_DIR`)."""
     problem = settings.get("problem")
     if isinstance(problem, str) and problem not in BUILT_IN:
         settings = {**settings, "problem": str(Path(problem).expanduser().resolve())}

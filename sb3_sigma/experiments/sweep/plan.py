@@ -9,12 +9,14 @@ one configuration, or one run alone. :func:`run_state` reads what the disk says 
 
 from __future__ import annotations
 
+import filecmp
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ...core.problems import BUILT_IN
 from ...errors import ConfigError, RunError, SweepError
 from ...learning.config import (
     DEFAULTS,
@@ -362,7 +364,8 @@ def check_consistent(plan: SweepPlan) -> None:
 def changed_settings(plan: SweepPlan, spec: RunSpec, run_dir: Path) -> list[str]:
     """How the ``config.json`` in ``run_dir`` differs from the plan's run ``spec``, as
     ``"key old -> new"`` (empty when it matches, or when there is no readable one), in the
-    settings that can change its numbers (how often it was checkpointed cannot)."""
+    settings that can change its numbers (how often it was checkpointed cannot); a problem file
+    is compared by :func:`same_problem`, not by the folder it was read from."""
     path = RunFolder(run_dir).config
     if not path.is_file():
         return []
@@ -372,11 +375,36 @@ def changed_settings(plan: SweepPlan, spec: RunSpec, run_dir: Path) -> list[str]
         return []  # a run that died while starting; it is started again
     wanted = plan.configs[spec.name].to_dict()
     ignored = {"log_dir", "progress", "name", "checkpoint_interval"}  # they change no number
+    if same_problem(saved.get("problem"), wanted["problem"]):
+        ignored.add("problem")
     return [
         f"{key} {saved.get(key)!r} -> {wanted[key]!r}"
         for key in wanted
         if key not in ignored and saved.get(key) != wanted[key]
     ]
+
+
+def same_problem(recorded: Any, wanted: str) -> bool:
+    """Whether a run made on ``recorded`` was made on the problem ``wanted``: the same built-in,
+    or problem files of the same name, with the same bytes where both are on this machine.
+
+    A run records the absolute path it read its file from; the same MADP file lies elsewhere in
+    another checkout or on another machine (``problems/`` at each repository's root), so an
+    export keeps its runs wherever the file is now.
+
+    :param recorded: the ``problem`` of a run's ``config.json``.
+    :param wanted: the plan's ``problem``: a built-in name or an absolute path.
+    """
+    if recorded == wanted:
+        return True
+    if not isinstance(recorded, str) or BUILT_IN.keys() & {recorded, wanted}:
+        return False
+    old, new = Path(recorded), Path(wanted)
+    if old.name != new.name:
+        return False
+    if old.is_file() and new.is_file():
+        return filecmp.cmp(old, new, shallow=False)
+    return True
 
 
 def check_sweep_size(plan: SweepPlan, jobs: int) -> None:
