@@ -33,6 +33,11 @@ STATISTICS = ("aoh", "oh")
 LOSSES = {"mse": "mse_loss", "huber": "smooth_l1_loss"}
 #: Optimizer name -> the ``torch.optim`` class of every network.
 OPTIMIZERS = {"rmsprop": "RMSprop", "adam": "Adam"}
+#: ``--engine``: the compiled step (numba), torch's, or numba where it is supported.
+ENGINE_CHOICES = ("auto", "numba", "torch")
+#: Whether ``--engine auto`` takes the numba engine where it is supported.
+AUTO_NUMBA = False
+
 #: The networks' initialisations: torch's ``nn.Linear`` and Keras's ``Dense`` (Glorot, zero bias).
 WEIGHT_INITS = ("torch", "glorot")
 
@@ -217,6 +222,12 @@ class RunConfig:
         "(where measured faster: 256+ inputs into a hidden layer of 32+ units), on or off (the "
         "dense network; the same numbers to float rounding)", "str", choices=("auto", "on", "off"),
     )  # fmt: skip
+    engine: str = _setting(
+        "auto", "what computes the gradient steps: torch (autograd and torch's optimizers), "
+        "numba (a compiled step for every seed at once, in place on the same tensors; CPU "
+        "only; the same numbers to float rounding) or auto (numba where the run allows it and "
+        "numba is installed, else torch)", "str", choices=ENGINE_CHOICES,
+    )  # fmt: skip
     device: str = _setting("cpu", "torch device of the networks: cpu, or cuda (cuda:N) where "
                            "torch sees a GPU", "str")  # fmt: skip
     log_dir: str = _setting("runs", "folder of run folders", "str", managed=True)
@@ -263,6 +274,10 @@ class RunConfig:
                 "--expected-rewards cannot be used with --force-policy (the forcing phase "
                 "learns from its own rewards): drop one of them"
             )
+        if self.engine == "numba":
+            why = self.numba_unsupported()
+            if why is not None:
+                raise ConfigError(f"--engine numba {why}; use --engine torch")
         if self.learning_starts < self.batch_size:
             raise ConfigError("--learning-starts must be at least --batch-size")
         if self.learning_starts > self.buffer_size:
@@ -299,6 +314,24 @@ class RunConfig:
         """SB3's ``progress_remaining`` at iteration ``iteration`` (0-based) of the run, which
         its schedules (here the step size's, ``--learning-rate-final``) are functions of."""
         return 1.0 - iteration / self.iterations
+
+    def numba_unsupported(self) -> str | None:
+        """Why the numba engine cannot run these settings (``None``: it can)."""
+        if self.device != "cpu":
+            return f"runs on the CPU only, not --device {self.device}"
+        try:
+            import numba  # noqa: F401
+        except ImportError:
+            return "needs numba (pip install numba)"
+        return None
+
+    @property
+    def resolved_engine(self) -> str:
+        """The engine that computes the gradient steps: ``--engine``, with ``auto`` resolved
+        (numba where :meth:`numba_unsupported` finds nothing and :data:`AUTO_NUMBA`)."""
+        if self.engine != "auto":
+            return self.engine
+        return "numba" if AUTO_NUMBA and self.numba_unsupported() is None else "torch"
 
     @property
     def uses_sigma(self) -> bool:
@@ -341,6 +374,8 @@ class RunConfig:
         unknown = sorted(set(data) - set(SETTINGS))
         if unknown:
             raise ConfigError(f"unknown setting(s) {', '.join(unknown)} in run config")
+        if "engine" not in data:  # written before --engine: trained by torch
+            data = {**data, "engine": "torch"}
         return cls(**data)
 
     def save(self, path: Path) -> None:

@@ -72,6 +72,10 @@ class NextStepDQN(DQN):
         the dense numbers to float rounding; it is not saved (a loaded learner is ``"off"``).
     :param lazy_rmsprop: on the sparse path, step torch's RMSprop lazily
         (:class:`~sb3_sigma.learning.lazy_rmsprop.LazyRMSprop`, the same state dict).
+    :param engine: ``"torch"`` (autograd and torch's optimizers) or ``"numba"`` (the compiled
+        step of :mod:`~sb3_sigma.learning.engine`, in place on the same parameter and
+        optimizer tensors; the same numbers to float rounding). Not saved (a loaded learner is
+        ``"torch"``).
     :param kwargs: passed to SB3's ``DQN``: the settings :meth:`train` uses (learning_rate,
         batch_size, gamma, max_grad_norm, policy_kwargs, seed, device) and
         ``replay_buffer_kwargs`` for :class:`~sb3_sigma.learning.replay.LearnerReplayBuffer`.
@@ -96,13 +100,16 @@ class NextStepDQN(DQN):
         seeds: Sequence[int] | None = None,
         sparse_inputs: str = "off",
         lazy_rmsprop: bool = True,
+        engine: str = "torch",
         **kwargs,
     ) -> None:
         kwargs.setdefault("replay_buffer_class", LearnerReplayBuffer)
         if sparse_inputs not in SPARSE_MODES:
             raise ValueError(f"sparse_inputs must be one of {SPARSE_MODES}, got {sparse_inputs!r}")
         self.loss, self.double_dqn = loss, double_dqn
-        self.sparse_inputs, self.lazy_rmsprop = sparse_inputs, lazy_rmsprop
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+        self.sparse_inputs, self.lazy_rmsprop, self.engine = sparse_inputs, lazy_rmsprop, engine
         self.successor: NextStepDQN | None = None
         if seeds is None and n_seeds is not None:
             if n_seeds < 1:
@@ -154,10 +161,17 @@ class NextStepDQN(DQN):
         :class:`LazyRMSprop` (the same settings and state; its state dict is torch RMSprop's)
         where ``lazy_rmsprop`` and the settings allow."""
         self._sparse = self._sparse_path()
-        if not self._sparse:
+        compiled = getattr(self, "engine", "torch") == "numba" and self.seed_batched
+        if compiled:
+            why = self.engine_unsupported()
+            if why is not None:
+                raise ValueError(f"engine 'numba' cannot train this learner: {why}")
+        if not self._sparse and not compiled:
             return
         for network in (self.policy.q_net, self.policy.q_net_target):
             column_major_(network.layers[0].weight)  # a column is then one contiguous row
+        if not self._sparse:
+            return
         optimizer = getattr(self.policy, "optimizer", None)
         if not self.lazy_rmsprop or type(optimizer) is not th.optim.RMSprop:
             return
@@ -190,7 +204,7 @@ class NextStepDQN(DQN):
     def _excluded_save_params(self) -> list[str]:
         # The memory is the run's, not the model's: a loaded learner gets none.
         excluded = ["successor", "replay_buffer_kwargs", "last_losses", "sparse_inputs"]
-        excluded += ["lazy_rmsprop", "_sparse", "_synced"]
+        excluded += ["lazy_rmsprop", "_sparse", "_synced", "engine"]
         return [*super()._excluded_save_params(), *excluded]
 
     def q_values(self, observations: th.Tensor, target: bool = False) -> th.Tensor:
@@ -231,6 +245,11 @@ class NextStepDQN(DQN):
             step (one gradient step, every seed learning): the trainer steps every learner's
             Adam at once (:func:`~sb3_sigma.learning.joint_adam.step_together`).
         """
+        if self.engine == "numba" and self.seed_batched:
+            if defer_step:
+                raise ValueError("the numba engine steps its optimizer itself (no defer_step)")
+            self._compiled_train(gradient_steps, batch_size, learning)
+            return
         if not self.policy.training:  # (a module walk, every step otherwise)
             self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
@@ -319,6 +338,122 @@ class NextStepDQN(DQN):
         if learning is not None:
             self.last_losses[~learning] = np.nan
         self.last_loss = float(self.last_losses[0] if n_seeds == 1 else self.last_losses.mean())
+
+    def engine_unsupported(self) -> str | None:
+        """Why the numba engine cannot train this learner (``None``: it can): it takes seed-
+        batched networks on the CPU with ReLU and at most one hidden layer, and torch's plain
+        RMSprop or Adam (one parameter group; no momentum, centring, weight decay, AMSGrad or
+        maximize)."""
+        if self.device.type != "cpu":
+            return f"it runs on the CPU only, not on {self.device}"
+        q_net = self.policy.q_net
+        if len(q_net.layers) > 2:
+            return f"it takes at most one hidden layer, not net_arch {q_net.net_arch}"
+        if q_net.activation_fn is not th.nn.ReLU:
+            return f"it takes the ReLU activation, not {q_net.activation_fn.__name__}"
+        optimizer = self.policy.optimizer
+        if not isinstance(optimizer, th.optim.RMSprop | th.optim.Adam):
+            return f"it steps RMSprop or Adam, not {type(optimizer).__name__}"
+        if len(optimizer.param_groups) != 1:
+            return "it takes one parameter group"
+        group = optimizer.param_groups[0]
+        options = ("momentum", "centered", "weight_decay", "amsgrad", "maximize", "capturable")
+        for option in (*options, "differentiable", "fused"):
+            if group.get(option):
+                return f"it takes no optimizer option {option}"
+        return None
+
+    def _compiled_train(
+        self, gradient_steps: int, batch_size: int, learning: np.ndarray | None
+    ) -> None:
+        """:meth:`train` by the numba engine (:func:`~sb3_sigma.learning.engine.td_step`): the
+        same draws and minibatches, the step written in place into the policy's parameters and
+        the optimizer's state."""
+        from . import engine
+
+        optimizer = self.policy.optimizer
+        self._update_learning_rate(optimizer)
+        group = optimizer.param_groups[0]
+        n_seeds, successor = self.n_seeds, self.successor
+        if successor is not None and successor.n_seeds != n_seeds:
+            raise ValueError(
+                f"this learner has {n_seeds} seeds but its successor {successor.n_seeds}"
+            )
+        adam = isinstance(optimizer, th.optim.Adam)
+        if learning is not None and learning.all():
+            learning = None
+        if adam and learning is not None:
+            raise ValueError(
+                "Adam counts its steps for every seed at once, so a seed cannot sit out a "
+                "step; use RMSprop"
+            )
+        mask = np.ones(n_seeds, dtype=bool) if learning is None else learning
+        only = {} if learning is None else {"learning": learning}
+        parameters = _layer_arrays(self.q_net)
+        states = [
+            _optimizer_arrays(optimizer, parameter, adam, rows=j == 0)
+            for j, parameter in enumerate(self._layer_parameters())
+        ]
+        if len(states) == 2:  # a linear network: no output layer
+            K = n_seeds
+            states += [(np.zeros((K, 0, 0), np.float32),) * 2, (np.zeros((K, 0), np.float32),) * 2]
+        lazy = isinstance(optimizer, LazyRMSprop)
+        last = optimizer._lazy[self.q_net.layers[0].weight].numpy() if lazy else None
+        last = np.zeros((n_seeds, 0), dtype=np.int64) if last is None else last
+        buffer, memory = self.replay_buffer, self.replay_buffer.memory
+        following = None if successor is None else _layer_arrays(successor.q_net_target)
+        online = None
+        if successor is not None and self.double_dqn:
+            online = _layer_arrays(successor.q_net)
+        beta1, beta2 = group.get("betas", (0.9, 0.999))
+        losses = np.full((gradient_steps, n_seeds), np.nan)
+        for step in range(gradient_steps):
+            slots = buffer._draw(batch_size, **only)
+            inputs = _sparse_arrays(memory.sparse_inputs(buffer.layout, slots))
+            actions = _flat(memory.actions)[memory.ring_slots(slots), buffer.layout.agent]
+            actions = np.ascontiguousarray(actions[:, buffer.layout.t].reshape(slots.shape))
+            rewards = _flat(memory.rewards)[memory.ring_slots(slots), buffer.layout.agent]
+            rewards = np.ascontiguousarray(rewards[:, buffer.layout.t].reshape(slots.shape))
+            if successor is None:
+                targets = rewards
+            else:
+                next_inputs = _sparse_arrays(memory.sparse_inputs(buffer.next_layout, slots))
+                n_actions = successor.action_space.n
+                next_q = np.empty((*slots.shape, n_actions), dtype=np.float32)
+                engine.q_values(*next_inputs, *following, next_q)
+                picked = next_q
+                if online is not None:
+                    picked = np.empty_like(next_q)
+                    engine.q_values(*next_inputs, *online, picked)
+                targets = np.empty(slots.shape, dtype=np.float32)
+                dones = np.zeros(slots.shape, dtype=np.float32)
+                engine.td_targets(rewards, dones, self.gamma, next_q, picked, online is not None,
+                                  targets)  # fmt: skip
+            clock = 0
+            if adam or lazy:  # Adam's count after this step; the lazy clock before it
+                clock = self._step_count(optimizer) + (1 if adam else 0)
+            engine.td_step(
+                *inputs, actions, targets, mask, *parameters,
+                *(s[0] for s in states), *(s[1] for s in states),
+                last, clock, engine.ADAM if adam else engine.RMSPROP, float(group["lr"]),
+                float(group.get("alpha", 0.0)), float(group["eps"]), float(beta1), float(beta2),
+                float(clock), self.loss == "huber", float(self.max_grad_norm), losses[step],
+            )  # fmt: skip
+            for parameter in self._layer_parameters():
+                optimizer.state[parameter]["step"] += 1
+        self._synced = None  # the online network moved: it is no longer the target's copy
+        self._n_updates += gradient_steps
+        self.last_losses = losses.mean(axis=0) if gradient_steps else np.full(n_seeds, np.nan)
+        self.last_losses[~mask] = np.nan
+        self.last_loss = float(self.last_losses[0] if n_seeds == 1 else self.last_losses.mean())
+
+    def _layer_parameters(self) -> list[th.Tensor]:
+        return [parameter for layer in self.q_net.layers for parameter in (layer.weight, layer.bias)]
+
+    @staticmethod
+    def _step_count(optimizer: th.optim.Optimizer) -> int:
+        state = optimizer.state.get(optimizer.param_groups[0]["params"][0])
+        return int(state["step"]) if state else 0
 
     def _steps_in_closed_form(self, observations) -> bool:
         """Whether :meth:`_linear_step` takes this step: a linear network (the small net) on
@@ -573,6 +708,75 @@ class NextStepDQN(DQN):
             self.export_seed(0).save(path, exclude, include)
         else:
             super().save(path, exclude, include)
+
+
+#: ``engine`` of :class:`NextStepDQN`: torch's autograd and optimizers, or the compiled step.
+ENGINES = ("torch", "numba")
+
+
+def _layer_arrays(network) -> list[np.ndarray]:
+    """A seed-batched network's parameters as the numpy views :func:`engine.td_step` takes:
+    the first weight as rows ``[K, in, H]``, its bias, and the output layer's weight and bias
+    (empty for a linear network)."""
+    layers = network.layers
+    arrays = [layers[0].weight.detach().transpose(1, 2).numpy(), layers[0].bias.detach().numpy()]
+    if len(layers) == 2:
+        arrays += [layers[1].weight.detach().numpy(), layers[1].bias.detach().numpy()]
+    else:
+        K = arrays[1].shape[0]
+        arrays += [np.zeros((K, 0, 0), dtype=np.float32), np.zeros((K, 0), dtype=np.float32)]
+    return arrays
+
+
+def _optimizer_arrays(
+    optimizer: th.optim.Optimizer, parameter: th.Tensor, adam: bool, rows: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """The optimizer state of ``parameter`` as numpy views (laid out as :func:`_layer_arrays`
+    lays out the parameter): RMSprop's square average (and an unused empty array), or Adam's
+    ``exp_avg_sq`` and ``exp_avg``. A state not yet made is made as torch makes it at the
+    first step; a state stored in another layout than the parameter is copied into its.
+
+    :param rows: ``parameter`` is a first weight, given as rows (``[K, in, H]``).
+    """
+    state = optimizer.state[parameter]
+    names = ("exp_avg_sq", "exp_avg") if adam else ("square_avg",)
+    if not state:
+        state["step"] = th.zeros((), dtype=th.get_default_dtype())
+        for name in names:
+            state[name] = th.zeros_like(parameter, memory_format=th.preserve_format)
+    arrays = []
+    for name in names:
+        value = state[name]
+        if value.stride() != parameter.stride():
+            value = state[name] = th.empty_like(parameter).copy_(value)
+        arrays.append(value.transpose(1, 2).numpy() if rows else value.numpy())
+    if not adam:
+        arrays.append(np.zeros((0,) * arrays[0].ndim, dtype=np.float32))
+    return arrays[0], arrays[1]
+
+
+_EMPTY_PICK: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _sparse_arrays(inputs: SparseInputs) -> tuple[np.ndarray, ...]:
+    """:class:`~sb3_sigma.learning.replay.SparseInputs` as the arrays of
+    :func:`engine.td_step`: own columns, values, valid; shared columns, values, valid; pick."""
+    own = (inputs.columns.numpy(), inputs.values.numpy(), inputs.valid.numpy())
+    K, _, B = own[1].shape
+    if inputs.shared is None:
+        return (
+            *own, np.zeros((K, 0), np.int64), np.zeros((K, 0, 0), np.float32),
+            np.zeros((K, 0), np.bool_), np.zeros((K, B), np.int64),
+        )  # fmt: skip
+    shared = inputs.shared
+    return (
+        *own, shared.columns.numpy(), shared.values.numpy(), shared.valid.numpy(),
+        inputs.pick.numpy(),
+    )  # fmt: skip
+
+
+def _flat(array: np.ndarray) -> np.ndarray:
+    return array.reshape(-1, *array.shape[2:])
 
 
 #: ``sparse_inputs`` of :class:`NextStepDQN`: ``"auto"`` (sparse for wide inputs into a hidden

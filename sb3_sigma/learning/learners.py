@@ -102,6 +102,7 @@ def build_learners(
                     loss=config.loss,
                     double_dqn=config.double_dqn,
                     sparse_inputs=config.sparse_inputs,
+                    engine=config.resolved_engine,
                     learning_rate=learning_rate(config),
                     batch_size=config.batch_size,
                     gamma=config.gamma,

@@ -204,6 +204,7 @@ class Trainer:
         :raises RunError: a folder exists already (nothing in it is touched).
         """
         config.validate()
+        config.engine = config.resolved_engine  # the run folder records the engine that ran
         if seeds is not None and len(seeds) == 1:  # --seeds 5 --name cfg: --seed 5 --name cfg-s5
             config = config.seed_config(seeds[0])
         if Path(config.problem).is_file():
@@ -322,6 +323,7 @@ class Trainer:
             # successor's, which steps after it), so every Adam can step at the end, at once.
             c = self.config
             joint = c.optimizer == "adam" and c.gradient_steps == 1 and learning.all()
+            joint = joint and c.resolved_engine == "torch"  # numba steps each Adam itself
             for i in range(n):
                 for t in range(h):
                     learner = self.learners[i][t]
