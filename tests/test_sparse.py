@@ -464,3 +464,17 @@ def test_planning_on_the_sparse_path_multiplies_only_the_non_zero_context(run):
     dense = network.history_q_values(histories, context, sparse_context=False)
     th.testing.assert_close(sparse, dense, rtol=1e-5, atol=1e-6)
     assert tail.uses_sparse_inputs  # so the learner plans this way
+
+
+def test_lazy_rmsprop_steps_with_the_live_step_size_after_a_load():
+    """After ``load_state_dict`` (which replaces torch's group dicts) a lazy column steps with
+    the step size the group holds now, as the dense columns do: a schedule that writes
+    ``lr`` reaches it."""
+    weight = column_major_(th.nn.Parameter(th.ones(1, 2, 3)))
+    optimizer = LazyRMSprop([weight], lazy=[weight], lr=0.01)
+    optimizer.load_state_dict(optimizer.state_dict())
+    optimizer.param_groups[0]["lr"] = 0.0
+    columns = th.tensor([[1]])
+    optimizer.set_column_grad(weight, columns, th.ones(1, 2, 1))
+    optimizer.step()
+    assert th.equal(weight.detach(), th.ones(1, 2, 3))

@@ -448,7 +448,8 @@ class NextStepDQN(DQN):
         self.last_loss = float(self.last_losses[0] if n_seeds == 1 else self.last_losses.mean())
 
     def _layer_parameters(self) -> list[th.Tensor]:
-        return [parameter for layer in self.q_net.layers for parameter in (layer.weight, layer.bias)]
+        layers = self.q_net.layers
+        return [parameter for layer in layers for parameter in (layer.weight, layer.bias)]
 
     @staticmethod
     def _step_count(optimizer: th.optim.Optimizer) -> int:
@@ -740,9 +741,9 @@ def _optimizer_arrays(
     """
     state = optimizer.state[parameter]
     names = ("exp_avg_sq", "exp_avg") if adam else ("square_avg",)
-    if not state:
+    if not state:  # in torch's order of the state's entries
         state["step"] = th.zeros((), dtype=th.get_default_dtype())
-        for name in names:
+        for name in sorted(names):
             state[name] = th.zeros_like(parameter, memory_format=th.preserve_format)
     arrays = []
     for name in names:
@@ -753,9 +754,6 @@ def _optimizer_arrays(
     if not adam:
         arrays.append(np.zeros((0,) * arrays[0].ndim, dtype=np.float32))
     return arrays[0], arrays[1]
-
-
-_EMPTY_PICK: dict[tuple[int, int], np.ndarray] = {}
 
 
 def _sparse_arrays(inputs: SparseInputs) -> tuple[np.ndarray, ...]:

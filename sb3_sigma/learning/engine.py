@@ -197,6 +197,8 @@ def td_step(
     g_b2 = np.empty(A, dtype=np.float32)
     zeros = np.zeros(H, dtype=np.float32)
     slot = np.full(n_in, -1, dtype=np.int64)
+    seen = np.zeros(D, dtype=np.bool_)
+    order = np.zeros(D, dtype=np.int64)
     for k in range(K):
         if not learning[k]:
             if lazy:  # as LazyRMSprop.put_back_seeds: the step it sat out is not a lag
@@ -261,12 +263,18 @@ def td_step(
                 if x != 0.0:
                     for j in range(H):
                         g_own[m, j] += x * dh[b, j]
+        n_seen = 0
         if D > 0:
             for d in range(D):
+                seen[d] = False
                 for j in range(H):
                     d_ctx[d, j] = 0.0
             for b in range(B):
                 d = pick[k, b]
+                if not seen[d]:  # the contexts in the order the rows first pick them
+                    seen[d] = True
+                    order[n_seen] = d
+                    n_seen += 1
                 for j in range(H):
                     d_ctx[d, j] += dh[b, j]
         for m in range(M2):
@@ -274,7 +282,10 @@ def td_step(
                 g_shared[m, j] = 0.0
             if not svalid[k, m]:
                 continue
-            for d in range(D):
+            # summed in the rows' order, not the contexts' labels (which depend on what the
+            # other seeds stored), so a seed's gradient is the same in any batch
+            for i in range(n_seen):
+                d = order[i]
                 x = svals[k, m, d]
                 if x != 0.0:
                     for j in range(H):

@@ -191,9 +191,17 @@ class LazyRMSprop(th.optim.RMSprop):
         decay = _decay(self._group_of[parameter]["alpha"], lag, state["square_avg"].dtype)
         return state["square_avg"] * decay[:, None]
 
+    def _regroup(self) -> None:
+        """Point every lazy parameter at its group again: torch's ``load_state_dict`` replaces
+        the group dicts, and a lazy step must read the live group (a step size schedule
+        writes its ``lr`` there)."""
+        for parameter in self._group_of:
+            self._group_of[parameter] = next(g for g in self.param_groups if _holds(g, parameter))
+
     def load_state_dict(self, state_dict: dict) -> None:
         """torch RMSprop's ``load_state_dict``; the loaded state has nothing pending."""
         super().load_state_dict(state_dict)
+        self._regroup()
         for parameter, last in self._lazy.items():
             last.fill_(self._clock(parameter))
 
@@ -222,6 +230,7 @@ class LazyRMSprop(th.optim.RMSprop):
     def load_pending_state_dict(self, state: dict) -> None:
         """Restore :meth:`pending_state_dict`."""
         super().load_state_dict(state["optimizer"])
+        self._regroup()
         for last, saved in zip(self._lazy.values(), state["last"], strict=True):
             last.copy_(saved)
 
