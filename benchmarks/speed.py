@@ -2,7 +2,7 @@
 
     python benchmarks/speed.py            # thesis size: memory 20,000 per learner (about 40 min)
     python benchmarks/speed.py --quick    # memory 500, a few hundred iterations (under 3 min)
-    python benchmarks/speed.py --seeds 1,10,50   # K seeds per process (issue 9, about 15 min)
+    python benchmarks/speed.py --seeds 1,10,50   # K seeds per process, torch and numba engines
 
 Every configuration runs in its own process (so its peak resident memory is its own): it trains
 Dec-Tiger with the thesis's settings (small net unless stated, batch 50, learning starts 5,000,
@@ -16,7 +16,9 @@ column is their machine.
 
 With ``--seeds``, every configuration of issue 9 runs once per K (each in its own process): it
 trains K seeds at once until learning starts (5,000 episodes), then times ``--measure`` more
-iterations. It reports ms per seed-iteration, the speed-up over K = 1 measured in the same run,
+iterations with each engine (``--engines``, torch and numba by default) from that same state in
+the same process. It reports ms per iteration and per seed-iteration, the ratio of the torch
+engine's time to each engine's, the speed-up over K = 1 measured in the same run,
 the peak resident memory, and the shares of an iteration (planning, simulation, memory, minibatch
 building, gradient steps, and the evaluation every 1,000 iterations, timed once and spread over
 them), then the targets.
@@ -25,6 +27,8 @@ them), then the targets.
 from __future__ import annotations
 
 import argparse
+import copy
+import dataclasses
 import json
 import resource
 import subprocess
@@ -136,102 +140,147 @@ SEEDED_MEMORY = [
 SHARES = ("planning", "simulation", "memory", "minibatches", "gradient steps", "evaluation")
 
 
-def measure_seeds(settings: dict, n_seeds: int, learning_starts: int, iterations: int) -> dict:
-    """Run in the child process: K seeds at once until learning starts, then time
-    ``iterations`` and one evaluation."""
+def measure_seeds(
+    settings: dict, n_seeds: int, learning_starts: int, iterations: int, engines: list[str]
+) -> list[dict]:
+    """Run in the child process: K seeds at once until learning starts, then, for each of
+    ``engines`` from that same state (a checkpoint of it loaded into a trainer of that engine),
+    time ``iterations`` and one evaluation. The engines' timed blocks alternate in
+    ``ENGINE_ROUNDS`` rounds, so that a change of the machine's load meets both alike."""
     from sb3_sigma.learning import trainer as trainer_module
     from sb3_sigma.learning.config import RunConfig
     from sb3_sigma.learning.dqn import NextStepDQN
     from sb3_sigma.learning.replay import EpisodeMemory, LearnerReplayBuffer
     from sb3_sigma.learning.trainer import Trainer
 
-    clock = dict.fromkeys(("planning", "simulation", "memory", "minibatches", "train"), 0.0)
+    names = ("planning", "simulation", "memory", "minibatches", "inputs", "train")
+    clock = dict.fromkeys(names, 0.0)
 
     trainer_module.plan_episode = timed(trainer_module.plan_episode, clock, "planning")
     Trainer._simulate = timed(Trainer._simulate, clock, "simulation")
     EpisodeMemory.add = timed(EpisodeMemory.add, clock, "memory")
+    # the numba engine builds its minibatches with EpisodeMemory.sparse_inputs itself
+    EpisodeMemory.sparse_inputs = timed(EpisodeMemory.sparse_inputs, clock, "inputs")
     buffer = LearnerReplayBuffer
     buffer.sample = timed(buffer.sample, clock, "minibatches")
     buffer.sample_sparse = timed(buffer.sample_sparse, clock, "minibatches")
     NextStepDQN.train = timed(NextStepDQN.train, clock, "train")
-    config = RunConfig(
+    base = RunConfig(
         **{"net": "small", **settings}, buffer_size=20_000, learning_starts=learning_starts,
         progress=False,
     )  # fmt: skip
+    rows = []
     with tempfile.TemporaryDirectory() as folder:
-        trainer = Trainer(config, Path(folder) / "batch", seeds=range(n_seeds))
-        while trainer.memory.size < learning_starts:
-            trainer.run_iteration()
-        clock.update(dict.fromkeys(clock, 0.0))
-        start = time.perf_counter()
-        for _ in range(iterations):
-            trainer.run_iteration()
-        total = time.perf_counter() - start
-        start = time.perf_counter()
-        trainer.evaluate(config.eval_episodes)
-        evaluation = (time.perf_counter() - start) * iterations / config.eval_interval
-    total += evaluation
-    parts = {
-        "planning": clock["planning"],
-        "simulation": clock["simulation"],
-        "memory": clock["memory"],
-        "minibatches": clock["minibatches"],
-        "gradient steps": clock["train"] - clock["minibatches"],
-        "evaluation": evaluation,
-    }
-    return {
-        "label": label(settings),
-        **settings,
-        "seeds": n_seeds,
-        "ms_per_seed_iteration": 1000 * total / (iterations * n_seeds),
-        "ms_per_iteration": 1000 * total / iterations,
-        "shares": {name: value / total for name, value in parts.items()},
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-    }
+        filled = Trainer(base, Path(folder) / "fill", seeds=range(n_seeds))
+        while filled.memory.size < learning_starts:
+            filled.run_iteration()
+        state = filled.state_dict()
+        del filled
+        trainers, sums, first = {}, {}, {}
+        for engine in engines:
+            config = dataclasses.replace(base, engine=engine)
+            trainer = Trainer(config, Path(folder) / engine, seeds=range(n_seeds))
+            trainer.load_state_dict(copy.deepcopy(state))  # as a checkpoint: its own copy
+            start = time.perf_counter()
+            trainer.run_iteration()  # the first learning iteration: numba loads its kernels
+            first[engine] = time.perf_counter() - start
+            trainers[engine], sums[engine] = trainer, dict.fromkeys((*names, "total"), 0.0)
+        rounds = min(ENGINE_ROUNDS, iterations)
+        for r in range(rounds):
+            for engine, trainer in trainers.items():
+                clock.update(dict.fromkeys(clock, 0.0))
+                block = iterations // rounds + (r < iterations % rounds)
+                start = time.perf_counter()
+                for _ in range(block):
+                    trainer.run_iteration()
+                sums[engine]["total"] += time.perf_counter() - start
+                for name in names:
+                    sums[engine][name] += clock[name]
+        for engine, trainer in trainers.items():
+            start = time.perf_counter()
+            trainer.evaluate(base.eval_episodes)
+            evaluation = (time.perf_counter() - start) * iterations / base.eval_interval
+            spent = sums[engine]
+            total = spent["total"] + evaluation
+            minibatches = spent["minibatches"] if engine == "torch" else spent["inputs"]
+            parts = {
+                "planning": spent["planning"],
+                "simulation": spent["simulation"],
+                "memory": spent["memory"],
+                "minibatches": minibatches,
+                "gradient steps": spent["train"] - minibatches,
+                "evaluation": evaluation,
+            }
+            rows.append({
+                "label": label(settings),
+                **settings,
+                "seeds": n_seeds,
+                "engine": engine,
+                "first_iteration_s": first[engine],
+                "ms_per_seed_iteration": 1000 * total / (iterations * n_seeds),
+                "ms_per_iteration": 1000 * total / iterations,
+                "shares": {name: value / total for name, value in parts.items()},
+                "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            })  # fmt: skip
+    return rows
+
+
+#: Alternating timed blocks per engine in :func:`measure_seeds`.
+ENGINE_ROUNDS = 4
 
 
 def print_seed_report(rows: list[dict], args: argparse.Namespace) -> None:
     print(f"\nDec-Tiger, K seeds per process, learning starts {args.learning_starts}, memory "
           f"20,000, {args.measure} timed iterations, torch threads 1\n")  # fmt: skip
-    print("| configuration | K | ms / iteration | ms / seed-iteration | speed-up over K = 1 | "
-          "peak RSS MB | " + " | ".join(SHARES) + " |")  # fmt: skip
-    print("|" + "---|" * (6 + len(SHARES)))
-    alone = {row["label"]: row for row in rows if row.get("seeds") == 1 and "error" not in row}
+    print("| configuration | K | engine | ms / iteration | ms / seed-iteration | torch / this "
+          "engine | speed-up over K = 1 | peak RSS MB | " + " | ".join(SHARES) + " |")  # fmt: skip
+    print("|" + "---|" * (8 + len(SHARES)))
+    ok = [row for row in rows if "error" not in row]
+    alone = {(row["label"], row["engine"]): row for row in ok if row.get("seeds") == 1}
+    torch = {(row["label"], row["seeds"]): row for row in ok if row["engine"] == "torch"}
     for row in rows:
         if "error" in row:
-            print(f"| {row['label']} | {row['seeds']} | failed: {row['error'].splitlines()[-1]} |")
+            print(f"| {row['label']} | {row['seeds']} | | failed: "
+                  f"{row['error'].splitlines()[-1]} |")  # fmt: skip
             continue
-        base = alone.get(row["label"])
+        base = alone.get((row["label"], row["engine"]))
         speedup = (
             f"{base['ms_per_seed_iteration'] / row['ms_per_seed_iteration']:.1f}" if base else ""
         )
+        baseline = torch.get((row["label"], row["seeds"]))
+        ratio = f"{baseline['ms_per_iteration'] / row['ms_per_iteration']:.2f}" if baseline else ""
         shares = " | ".join(f"{row['shares'][name]:.0%}" for name in SHARES)
         print(
-            f"| {row['label']} | {row['seeds']} | {row['ms_per_iteration']:.2f} | "
-            f"{row['ms_per_seed_iteration']:.3f} | {speedup} | {row['peak_rss_mb']:.0f} | "
-            f"{shares} |"
+            f"| {row['label']} | {row['seeds']} | {row['engine']} | "
+            f"{row['ms_per_iteration']:.2f} | {row['ms_per_seed_iteration']:.3f} | {ratio} | "
+            f"{speedup} | {row['peak_rss_mb']:.0f} | {shares} |"
         )
     print("\nTargets (issue 9):")
     largest = max(args.seeds)
     for settings, target in SEEDED:
         row = next((r for r in rows if r["label"] == label(settings) and r["seeds"] == largest
-                    and "error" not in r), None)  # fmt: skip
+                    and "error" not in r and r["engine"] == args.engines[-1]), None)  # fmt: skip
         if row is not None:
             hours = row["ms_per_seed_iteration"] * 50 * 1_000_000 / 3.6e6
             print(
-                f"- {row['label']}, K = {largest}: {row['ms_per_seed_iteration']:.3f} ms per "
+                f"- {row['label']}, K = {largest}, {row['engine']}: "
+                f"{row['ms_per_seed_iteration']:.3f} ms per "
                 f"seed-iteration (target <= {target}); one table row (50 seeds x 1,000,000 "
                 f"iterations) {hours:.1f} h on one core; peak {row['peak_rss_mb'] / 1024:.2f} GB "
                 "(target <= 8)"
             )
-    ones = {r["label"]: r for r in rows if r["seeds"] == 1 and "error" not in r}
+    ones = {
+        r["label"]: r
+        for r in rows
+        if r["seeds"] == 1 and "error" not in r and r["engine"] == args.engines[-1]
+    }
     idqn, sigma = (ones.get(label(settings)) for settings, _ in (SEEDED[0], SEEDED[4]))
     if idqn and sigma:
         ratio = sigma["ms_per_iteration"] / idqn["ms_per_iteration"]
         print(f"- K = 1: sigma-DQN / i-DQN per iteration at h=3 (individual actions): {ratio:.2f} "
               "(target <= 1.3)")  # fmt: skip
     for row in rows:
-        if row.get("horizon") == 4 and "error" not in row:
+        if row.get("horizon") == 4 and "error" not in row and row["engine"] == args.engines[-1]:
             print(f"- {row['label']}, K = {row['seeds']}: peak {row['peak_rss_mb'] / 1024:.2f} GB "
                   "(target <= 8)")  # fmt: skip
 
@@ -239,6 +288,8 @@ def print_seed_report(rows: list[dict], args: argparse.Namespace) -> None:
 def run_seeded(args: argparse.Namespace) -> list[dict]:
     jobs = [(settings, k) for settings, _ in SEEDED for k in args.seeds]
     jobs += [(settings, 10) for settings in SEEDED_MEMORY]
+    if args.only_seeded:
+        jobs = [(settings, k) for settings, k in jobs if settings.get("horizon") == 3]
     rows = []
     for settings, k in jobs:
         if args.only and args.only not in label(settings):
@@ -246,13 +297,13 @@ def run_seeded(args: argparse.Namespace) -> list[dict]:
         start = time.time()
         command = [sys.executable, __file__, "--child", json.dumps(settings), "--child-seeds",
                    str(k), "--learning-starts", str(args.learning_starts), "--measure",
-                   str(args.measure)]  # fmt: skip
+                   str(args.measure), "--engines", ",".join(args.engines)]  # fmt: skip
         result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
         if result.returncode != 0:
-            rows.append({"label": label(settings), **settings, "seeds": k,
+            rows.append({"label": label(settings), **settings, "seeds": k, "engine": "",
                          "error": result.stderr.strip()[-500:]})  # fmt: skip
         else:
-            rows.append(json.loads(result.stdout.strip().splitlines()[-1]))
+            rows += json.loads(result.stdout.strip().splitlines()[-1])
         print(f"{label(settings)}, K = {k}: done in {time.time() - start:.0f} s", file=sys.stderr,
               flush=True)  # fmt: skip
     return rows
@@ -341,6 +392,13 @@ def main() -> int:
     parser.add_argument(
         "--seeds", default=None, help="K seeds per process to time, e.g. 1,10,50 (issue 9)"
     )
+    parser.add_argument(
+        "--engines", default="torch,numba", help="with --seeds: the engines to time, each from "
+        "the same state in the same process (the first is the baseline of the ratio column)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--only-seeded", action="store_true", help="with --seeds: skip the h=4 memory rows"
+    )
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--child-seeds", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -349,11 +407,13 @@ def main() -> int:
     args.measure = args.measure or (100 if args.quick else 1_000)
     if args.child is not None and args.child_seeds is not None:
         settings = json.loads(args.child)
-        row = measure_seeds(settings, args.child_seeds, args.learning_starts, args.measure)
+        engines = args.engines.split(",")
+        row = measure_seeds(settings, args.child_seeds, args.learning_starts, args.measure, engines)
         print(json.dumps(row))
         return 0
     if args.seeds is not None:
         args.seeds = [int(k) for k in args.seeds.split(",")]
+        args.engines = args.engines.split(",")
         rows = run_seeded(args)
         print_seed_report(rows, args)
         if args.json_out:
