@@ -57,6 +57,8 @@ CASES = [  # (settings, seeds)
     (dict(learner="sigma", exploration="individual-rules", net="small", statistic="oh"),
      [0, 1, 2, 3]),  # fmt: skip
     (dict(learner="sigma", exploration="joint-rules", net="small", gradient_steps=2), None),
+    (dict(learner="sigma", exploration="individual-actions", net="small", restarts=2,
+          expected_rewards=True, weight_init="glorot"), [0, 1]),  # fmt: skip
     (dict(learner="sigma-delta", exploration="sequenced", net="small"), [0, 1, 2, 3]),
     (dict(learner="sigma-delta", exploration="sequenced", net="large"), [0, 1, 2, 3]),
     (dict(learner="sigma-delta", exploration="sequenced", net="large", statistic="oh",
@@ -89,6 +91,28 @@ def test_numba_engine_trains_as_torch(tmp_path, settings, seeds):
             assert type(a.policy.optimizer) is type(b.policy.optimizer)
             tensors = zip(learner_tensors(a), learner_tensors(b), strict=True)
             for x, y in tensors:
+                assert relative_difference(x, y) <= TOLERANCE
+
+
+@pytest.mark.parametrize("net", ["small", "large"])
+def test_numba_engine_leaves_a_seed_out_as_torch(tmp_path, net):
+    """A seed whose memory restarts (as when its forcing phase ends) sits out the steps until
+    its memory holds ``learning_starts`` episodes again, on either engine alike, while its
+    companions learn."""
+    runs = []
+    for engine in ("torch", "numba"):
+        config = small(engine=engine, learner="sigma-delta", exploration="sequenced", net=net)
+        trainer = trained(config, tmp_path / engine, 60, [0, 1, 2])
+        trainer.memory.clear([1])
+        for _ in range(60):
+            trainer.run_iteration()
+        runs.append(trainer)
+    torch_run, numba_run = runs
+    assert list(numba_run.loss_counts) == [101, 41 + 41, 101] == list(torch_run.loss_counts)
+    assert np.array_equal(torch_run.memory.histories, numba_run.memory.histories)
+    for chain_a, chain_b in zip(torch_run.learners, numba_run.learners, strict=True):
+        for a, b in zip(chain_a, chain_b, strict=True):
+            for x, y in zip(learner_tensors(a), learner_tensors(b), strict=True):
                 assert relative_difference(x, y) <= TOLERANCE
 
 
