@@ -15,6 +15,12 @@ with a leading seed dimension. Every minibatch tensor is ``[K, B, ...]`` and one
 trains all K seeds, each exactly as if it were alone: its own initialisation, gradient, RMSprop
 state and gradient clipping. A lone run is K = 1 of the same code.
 
+**Engines.** ``engine="torch"`` steps with autograd and torch's optimizers; ``engine="numba"``
+with the compiled step of :mod:`~sb3_sigma.learning.engine` (:meth:`NextStepDQN.train` draws the
+same minibatches from the same generators, and the kernel writes the step into the same
+parameter and optimizer-state tensors, so everything that reads them is unchanged). The two
+agree to float rounding, not bit for bit (``tests/test_engine.py``).
+
 **Files.** A lone learner saves as the standard SB3 zip of SB3's own ``MlpPolicy`` (what
 ``stable_baselines3.DQN.load`` opens), and :meth:`NextStepDQN.load` reads such a zip back into
 a K = 1 learner with exactly those parameters and optimizer state. One seed of a batch is
@@ -409,7 +415,7 @@ class NextStepDQN(DQN):
         losses = np.full((gradient_steps, n_seeds), np.nan)
         for step in range(gradient_steps):
             slots = buffer._draw(batch_size, **only)
-            inputs = _sparse_arrays(memory.sparse_inputs(buffer.layout, slots))
+            inputs = _input_arrays(memory, buffer.layout, slots)
             actions = _flat(memory.actions)[memory.ring_slots(slots), buffer.layout.agent]
             actions = np.ascontiguousarray(actions[:, buffer.layout.t].reshape(slots.shape))
             rewards = _flat(memory.rewards)[memory.ring_slots(slots), buffer.layout.agent]
@@ -417,7 +423,7 @@ class NextStepDQN(DQN):
             if successor is None:
                 targets = rewards
             else:
-                next_inputs = _sparse_arrays(memory.sparse_inputs(buffer.next_layout, slots))
+                next_inputs = _input_arrays(memory, buffer.next_layout, slots)
                 n_actions = successor.action_space.n
                 next_q = np.empty((*slots.shape, n_actions), dtype=np.float32)
                 engine.q_values(*next_inputs, *following, next_q)
@@ -754,6 +760,23 @@ def _optimizer_arrays(
     if not adam:
         arrays.append(np.zeros((0,) * arrays[0].ndim, dtype=np.float32))
     return arrays[0], arrays[1]
+
+
+def _input_arrays(memory, layout, slots: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The minibatch inputs of ``layout`` for ``slots`` as the arrays of
+    :func:`engine.td_step`: sparse (:meth:`EpisodeMemory.sparse_inputs`) from
+    :data:`SPARSE_MIN_INPUTS` inputs on, else the dense inputs with every column marked
+    touched, which are cheaper to build there."""
+    if layout.input_size >= SPARSE_MIN_INPUTS:
+        return _sparse_arrays(memory.sparse_inputs(layout, slots))
+    dense = memory.inputs(layout, slots)  # [K, B, n]
+    K, B, n = dense.shape
+    return (
+        np.tile(np.arange(n, dtype=np.int64), (K, 1)),
+        np.ascontiguousarray(dense.transpose(0, 2, 1)),
+        np.ones((K, n), np.bool_), np.zeros((K, 0), np.int64), np.zeros((K, 0, 0), np.float32),
+        np.zeros((K, 0), np.bool_), np.zeros((K, B), np.int64),
+    )  # fmt: skip
 
 
 def _sparse_arrays(inputs: SparseInputs) -> tuple[np.ndarray, ...]:
