@@ -12,7 +12,8 @@ same tensors as on the torch path.
 
 The inputs come as the project's sparse minibatch
 (:class:`~sb3_sigma.learning.replay.SparseInputs`): per seed, its touched columns and their
-values, and each distinct context once (``shared``, ``pick``). The first layer is held as rows,
+values, and each distinct context once (``shared``, ``pick``); narrow dense inputs come as every
+column touched, with no shared part. Zero inputs are skipped. The first layer is held as rows,
 ``w1 [K, in, H]`` (row c: the weights of input c, the column-major layout of
 :func:`~sb3_sigma.learning.lazy_rmsprop.column_major_`); for a linear network the first layer
 is the output layer (``H = A``) and the second layer's arrays are empty.
