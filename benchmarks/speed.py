@@ -14,14 +14,14 @@ the peak resident memory and the bytes held by the replay memory, then the targe
 figures come from the same run on the same machine, so compare them with each other; the thesis
 column is their machine.
 
-With ``--seeds``, every configuration of the seed-batching targets runs once per K (each in its own process): it
-trains K seeds at once until learning starts (5,000 episodes), then times ``--measure`` more
-iterations with each engine (``--engines``, torch and numba by default) from that same state in
-the same process. It reports ms per iteration and per seed-iteration, the ratio of the torch
-engine's time to each engine's, the speed-up over K = 1 measured in the same run,
-the peak resident memory, and the shares of an iteration (planning, simulation, memory, minibatch
-building, gradient steps, and the evaluation every 1,000 iterations, timed once and spread over
-them), then the targets.
+With ``--seeds``, every configuration of the seed-batching targets runs once per K (each in its
+own process): it trains K seeds at once until learning starts (5,000 episodes), then times
+``--measure`` more iterations with each engine (``--engines``, torch and numba by default) from
+that same state in the same process. It reports ms per iteration and per seed-iteration, the
+ratio of the torch engine's time to each engine's, the speed-up over K = 1 measured in the same
+run, the peak resident memory, and the shares of an iteration (planning, simulation, memory,
+minibatch building, gradient steps, and the evaluation every 1,000 iterations, timed once and
+spread over them), then the targets.
 """
 
 from __future__ import annotations
@@ -390,9 +390,7 @@ def main() -> int:
     parser.add_argument("--measure", type=int, default=None, help="timed iterations")
     parser.add_argument("--only", default=None, help="run configurations whose label has this")
     parser.add_argument("--json", dest="json_out", default=None, help="also write rows here")
-    parser.add_argument(
-        "--seeds", default=None, help="K seeds per process to time, e.g. 1,10,50"
-    )
+    parser.add_argument("--seeds", default=None, help="K seeds per process to time, e.g. 1,10,50")
     parser.add_argument(
         "--engines", default="torch,numba", help="with --seeds: the engines to time, each from "
         "the same state in the same process (the first is the baseline of the ratio column)",

@@ -52,21 +52,62 @@ def learner_tensors(learner) -> list[th.Tensor]:
 CASES = [  # (settings, seeds)
     (dict(learner="idqn", exploration="individual-actions", net="small"), None),
     (dict(learner="idqn", exploration="joint-rules", net="large"), [0, 1, 2, 3]),
-    (dict(learner="sigma", exploration="individual-actions", net="large", loss="huber",
-          max_grad_norm=0.5, double_dqn=True), None),  # fmt: skip
-    (dict(learner="sigma", exploration="individual-rules", net="small", statistic="oh"),
-     [0, 1, 2, 3]),  # fmt: skip
+    (
+        dict(
+            learner="sigma",
+            exploration="individual-actions",
+            net="large",
+            loss="huber",
+            max_grad_norm=0.5,
+            double_dqn=True,
+        ),
+        None,
+    ),  # fmt: skip
+    (
+        dict(learner="sigma", exploration="individual-rules", net="small", statistic="oh"),
+        [0, 1, 2, 3],
+    ),  # fmt: skip
     (dict(learner="sigma", exploration="joint-rules", net="small", gradient_steps=2), None),
-    (dict(learner="sigma", exploration="individual-actions", net="small", restarts=2,
-          expected_rewards=True, weight_init="glorot"), [0, 1]),  # fmt: skip
+    (
+        dict(
+            learner="sigma",
+            exploration="individual-actions",
+            net="small",
+            restarts=2,
+            expected_rewards=True,
+            weight_init="glorot",
+        ),
+        [0, 1],
+    ),  # fmt: skip
     (dict(learner="sigma-delta", exploration="sequenced", net="small"), [0, 1, 2, 3]),
     (dict(learner="sigma-delta", exploration="sequenced", net="large"), [0, 1, 2, 3]),
-    (dict(learner="sigma-delta", exploration="sequenced", net="large", statistic="oh",
-          sparse_inputs="off", double_dqn=True), None),  # fmt: skip
-    (dict(learner="sigma-delta", exploration="sequenced", net="large", optimizer="adam"),
-     [0, 1, 2]),  # fmt: skip
-    (dict(learner="sigma-delta", exploration="sequenced", net="small", sparse_inputs="on",
-          tau=0.3, target_update_interval=4, learning_rate_final=0.0), None),  # fmt: skip
+    (
+        dict(
+            learner="sigma-delta",
+            exploration="sequenced",
+            net="large",
+            statistic="oh",
+            sparse_inputs="off",
+            double_dqn=True,
+        ),
+        None,
+    ),  # fmt: skip
+    (
+        dict(learner="sigma-delta", exploration="sequenced", net="large", optimizer="adam"),
+        [0, 1, 2],
+    ),  # fmt: skip
+    (
+        dict(
+            learner="sigma-delta",
+            exploration="sequenced",
+            net="small",
+            sparse_inputs="on",
+            tau=0.3,
+            target_update_interval=4,
+            learning_rate_final=0.0,
+        ),
+        None,
+    ),  # fmt: skip
 ]
 
 
@@ -148,8 +189,15 @@ def test_numba_seed_alone_equals_the_seed_in_a_batch(tmp_path, net):
     "options",
     [
         dict(net="large"),
-        dict(optimizer="adam", tau=0.3, target_update_interval=4, gradient_steps=2,
-             double_dqn=True, loss="huber", learning_rate_final=0.0),  # fmt: skip
+        dict(
+            optimizer="adam",
+            tau=0.3,
+            target_update_interval=4,
+            gradient_steps=2,
+            double_dqn=True,
+            loss="huber",
+            learning_rate_final=0.0,
+        ),  # fmt: skip
     ],
 )
 def test_numba_run_resumes_bit_for_bit(tmp_path, options):

@@ -188,6 +188,4 @@ def input_layout(
     constant = table.shape[1] + sigma + rules == 0
     if constant:
         table = np.full((1, 1), 0.0 if empty_history_input == "zero" else 1.0, dtype=np.float32)
-    return InputLayout(
-        agent, t, table, sigma, rules, sees_sigma, sees_rules, statistic, constant
-    )
+    return InputLayout(agent, t, table, sigma, rules, sees_sigma, sees_rules, statistic, constant)
