@@ -1,5 +1,7 @@
 """The committed thesis-settings results (experiments/results/): the report regenerates them."""
 
+import importlib.util
+import json
 from pathlib import Path
 
 import pytest
@@ -39,3 +41,21 @@ def test_committed_results_stay_small():
     assert TABLES and sum(path.stat().st_size for path in files) < 30e6
     assert not [path for path in files if path.suffix in (".pt", ".zip")]
     assert not [path for path in files if "tfevents" in path.name]
+
+
+@pytest.mark.slow
+def test_the_empty_history_arms_table_regenerates_exactly():
+    """``python experiments/empty_history_arms.py > experiments/results/empty-history/arms.md``:
+    the arms' ends after 50,000 iterations and the committed row split by its t = 0 start."""
+    spec = importlib.util.spec_from_file_location(
+        "empty_history_arms", RESULTS.parent / "empty_history_arms.py"
+    )
+    arms = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(arms)
+    table = arms.markdown(arms.arms()) + "\n\n" + arms.start_table() + "\n"
+    assert table == (RESULTS / "empty-history" / "arms.md").read_text()
+    # each arm's evaluation at 50,000 iterations is its final policy, the one results.json holds
+    for run in (RESULTS / "empty-history").glob("*-s*"):
+        results = json.loads((run / "results.json").read_text())
+        assert results["iterations"] == arms.ITERATION
+        assert arms.value_at(run) == pytest.approx(results["exact_value"], abs=1e-9)
