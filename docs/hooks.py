@@ -10,6 +10,8 @@ A page asks for a generated part with an HTML comment on a line of its own:
 - ``<!-- generated: results-figures -->``: every figure under ``experiments/results/*/report/``;
 - ``<!-- generated: benchmarks -->``: the latest ``benchmarks/results/*.json`` of each kind;
 - ``<!-- generated: changelog -->``: ``CHANGELOG.md``;
+- ``<!-- generated: empty-history-arms -->`` and ``empty-history-starts``: the two tables of
+  ``experiments/results/empty-history/arms.md`` (``experiments/empty_history_arms.py``);
 - ``<!-- data-date: EXPORT CONFIGURATION -->``: the date of a committed row's data (the last
   run of that configuration in ``experiments/results/EXPORT/sweep.json``; ``*``: of any);
 - ``<!-- figures: EXPORT CONFIGURATION -->``: the figures of that export whose names end with
@@ -246,6 +248,11 @@ def changelog() -> str:
     return re.sub(r"^# .*\n", "", text, count=1)
 
 
+def empty_history_tables() -> list[str]:
+    """The tables of ``experiments/results/empty-history/arms.md``: the arms, the t = 0 starts."""
+    return (RESULTS / "empty-history" / "arms.md").read_text().strip().split("\n\n")
+
+
 GENERATORS = {
     "train-flags": train_flags,
     "presets": presets_table,
@@ -253,6 +260,8 @@ GENERATORS = {
     "results-figures": results_figures,
     "benchmarks": benchmarks,
     "changelog": changelog,
+    "empty-history-arms": lambda: empty_history_tables()[0],
+    "empty-history-starts": lambda: empty_history_tables()[1],
 }
 
 

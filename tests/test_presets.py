@@ -2,6 +2,7 @@
 bad presets."""
 
 import csv
+import dataclasses
 import json
 
 import pytest
@@ -137,11 +138,16 @@ def test_each_measured_rate_is_its_row_of_the_committed_presets_report():
                         "sigma": (20, 50), "sigma-delta-restarts": (50, 50)}  # fmt: skip
 
 
-def test_the_thesis_preset_is_the_defaults():
+def test_the_thesis_preset_is_the_defaults_but_for_the_t0_learners_reading():
+    """Every budget setting of the thesis's, and the reading of its t = 0 i-DQN learner that the
+    committed arms support (a zero input, Keras's initialisation); the train.py defaults keep
+    the reading every committed row ran with."""
     preset = load_preset("thesis")
-    expected = {key: getattr(DEFAULTS, key) for key in BUDGET_KEYS}
+    reading = {"empty_history_input": "zero", "weight_init": "glorot"}
+    expected = {key: getattr(DEFAULTS, key) for key in BUDGET_KEYS} | reading
     assert preset.settings == {k: v for k, v in expected.items() if v is not None}
-    assert RunConfig(**preset.settings) == DEFAULTS
+    assert RunConfig(**preset.settings) == dataclasses.replace(DEFAULTS, **reading)
+    assert (DEFAULTS.empty_history_input, DEFAULTS.weight_init) == ("one", "torch")
 
 
 @pytest.mark.parametrize("name", available())
