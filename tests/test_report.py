@@ -352,8 +352,9 @@ def test_budget_labels_cannot_be_misread():
     assert label(shortened, 8, iterations=300_000) == (
         "thesis settings, 300,000 of the thesis's 1,000,000 iterations, 8 seeds"
     )
-    assert label(shortened, 8, iterations=300_000, eval_interval=500) == (
-        "thesis budget with changed settings: NOT the thesis budget (300,000 iterations, 8 seeds)"
+    assert label(shortened, 8, iterations=300_000, eval_interval=500) == (  # names the change
+        "thesis settings with eval_interval=500: NOT the thesis budget (300,000 iterations, 8 "
+        "seeds)"
     )
     quick = {"budget": "quick", "thesis_budget": False}
     assert label(quick, 4, iterations=8000, learning_rate=0.01, reward_scale=0.1) == (

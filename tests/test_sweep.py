@@ -258,7 +258,7 @@ def test_the_progress_line_names_the_budget_as_the_report_does(tmp_path):
     )
     changed = plan_sweep(experiment, tmp_path / "changed", seeds=1, overrides={"epsilon": 0.2})
     assert changed.label == (
-        "row [thesis budget with changed settings: NOT the thesis budget (1,000,000 iterations)]"
+        "row [thesis settings with epsilon=0.2: NOT the thesis budget (1,000,000 iterations)]"
     )
     quick = plan_sweep(experiment, tmp_path / "quick", seeds=1, budget="quick")
     assert quick.label == "row [quick budget: NOT the thesis budget (8,000 iterations)]"

@@ -242,7 +242,8 @@ def test_enqueue_turns_a_preset_into_the_params_of_a_trial_that_trains_it():
                 "give the study --set learning_rate_final=0.0"),
         str(RETIRED_DIR / "fast.toml"): (flags, "statistic='aoh' where this study's trials have "
                                          "'oh'; give the study --statistic aoh"),
-        "thesis": ([*flags[:-4], "--statistic", "aoh", "--set", "final_eval_episodes=10000"],
+        "thesis": ([*flags[:-4], "--statistic", "aoh", "--set", "final_eval_episodes=10000",
+                    "--set", "weight_init=glorot", "--set", "empty_history_input=zero"],
                    "its batch_size 50 is outside the search space ((16, 32, 64)); give the "
                    "study --set batch_size=50"),
         str(RETIRED_DIR / "fast-oh.toml"): (flags, "learning_rate_final=None where this study's "

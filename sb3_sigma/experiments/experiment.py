@@ -423,6 +423,12 @@ def _changed_of_preset(preset: str, configs: Sequence[RunConfig]) -> str:
         base = dataclasses.replace(DEFAULTS, **load_preset(preset, former=True).settings)
     except ConfigError:  # a preset file since removed: name no changes rather than fail
         return ""
+    return _changed_from(base, configs)
+
+
+def _changed_from(base: RunConfig, configs: Sequence[RunConfig]) -> str:
+    """The budget settings (but the iterations and restarts) in which every run differs from
+    ``base``, as ``key=value``, comma-separated."""
     keys = [key for key in BUDGET_KEYS if key not in ("iterations", "restarts")]
     changed = [key for key in keys if all(getattr(c, key) != getattr(base, key) for c in configs)]
     values = {key: {str(getattr(c, key)) for c in configs} for key in changed}
@@ -461,9 +467,13 @@ def budget_words(
             iterations += " iterations"
         source = budget_text(budget, False, presets)
         names = set(presets)
+        changed = ""
         if presets and all(presets) and len(names) == 1:  # what the runs change of the preset
             changed = _changed_of_preset(str(names.pop()), configs)
-            source = source.replace(":", f" with {changed}:", 1) if changed else source
+        elif budget == "thesis" and not any(presets):  # what they change of the thesis's
+            changed = _changed_from(DEFAULTS, configs)
+            source = "thesis settings:" + source.split(":", 1)[1] if changed else source
+        source = source.replace(":", f" with {changed}:", 1) if changed else source
         return f"{source} ({iterations}{seeds})"
     if (low, high) != (DEFAULTS.iterations, DEFAULTS.iterations):
         iterations = f"{iterations} of the thesis's {DEFAULTS.iterations:,}"

@@ -374,7 +374,9 @@ def changed_settings(plan: SweepPlan, spec: RunSpec, run_dir: Path) -> list[str]
     except json.JSONDecodeError:
         return []  # a run that died while starting; it is started again
     wanted = plan.configs[spec.name].to_dict()
-    ignored = {"log_dir", "progress", "name", "checkpoint_interval"}  # they change no number
+    # they change no number; the engines agree to float rounding, and a run folder records the
+    # engine that ran (``auto`` resolved)
+    ignored = {"log_dir", "progress", "name", "checkpoint_interval", "engine"}
     if same_problem(saved.get("problem"), wanted["problem"]):
         ignored.add("problem")
     return [
