@@ -239,8 +239,8 @@ class RunConfig:
     engine: str = _setting(
         "auto", "what computes the gradient steps: torch (autograd and torch's optimizers), "
         "numba (a compiled step for every seed at once, in place on the same tensors; CPU "
-        "only; the same numbers to float rounding) or auto (numba where the run allows it and "
-        "numba is installed, else torch)", "str", choices=ENGINE_CHOICES,
+        "only; the same numbers to float rounding; faster only for large networks so far) or "
+        "auto (torch)", "str", choices=ENGINE_CHOICES,
     )  # fmt: skip
     device: str = _setting("cpu", "torch device of the networks: cpu, or cuda (cuda:N) where "
                            "torch sees a GPU", "str")  # fmt: skip
