@@ -336,14 +336,19 @@ class NextStepDQN(DQN):
             held.put_back()
         self._n_updates += gradient_steps
         if not losses:
-            self.last_losses = np.full(n_seeds, np.nan)
+            per_seed = np.full(n_seeds, np.nan)
         elif len(losses) == 1:
-            self.last_losses = losses[0].cpu().numpy().astype(np.float64)
+            per_seed = losses[0].cpu().numpy().astype(np.float64)
         else:
-            self.last_losses = th.stack(losses).cpu().numpy().mean(axis=0, dtype=np.float64)
+            per_seed = th.stack(losses).cpu().numpy().mean(axis=0, dtype=np.float64)
+        self._record_losses(per_seed, learning)
+
+    def _record_losses(self, per_seed: np.ndarray, learning: np.ndarray | None) -> None:
+        """``last_losses`` (NaN for a seed that sat out) and SB3's ``last_loss`` of a step."""
+        self.last_losses = per_seed
         if learning is not None:
             self.last_losses[~learning] = np.nan
-        self.last_loss = float(self.last_losses[0] if n_seeds == 1 else self.last_losses.mean())
+        self.last_loss = float(per_seed[0] if self.n_seeds == 1 else per_seed.mean())
 
     def engine_unsupported(self) -> str | None:
         """Why the numba engine cannot train this learner (``None``: it can): it takes seed-
@@ -416,10 +421,7 @@ class NextStepDQN(DQN):
         for step in range(gradient_steps):
             slots = buffer._draw(batch_size, **only)
             inputs = _input_arrays(memory, buffer.layout, slots)
-            actions = _flat(memory.actions)[memory.ring_slots(slots), buffer.layout.agent]
-            actions = np.ascontiguousarray(actions[:, buffer.layout.t].reshape(slots.shape))
-            rewards = _flat(memory.rewards)[memory.ring_slots(slots), buffer.layout.agent]
-            rewards = np.ascontiguousarray(rewards[:, buffer.layout.t].reshape(slots.shape))
+            actions, rewards = buffer.actions_and_rewards(slots)
             if successor is None:
                 targets = rewards
             else:
@@ -449,9 +451,8 @@ class NextStepDQN(DQN):
                 optimizer.state[parameter]["step"] += 1
         self._synced = None  # the online network moved: it is no longer the target's copy
         self._n_updates += gradient_steps
-        self.last_losses = losses.mean(axis=0) if gradient_steps else np.full(n_seeds, np.nan)
-        self.last_losses[~mask] = np.nan
-        self.last_loss = float(self.last_losses[0] if n_seeds == 1 else self.last_losses.mean())
+        per_seed = losses.mean(axis=0) if gradient_steps else np.full(n_seeds, np.nan)
+        self._record_losses(per_seed, learning)
 
     def _layer_parameters(self) -> list[th.Tensor]:
         layers = self.q_net.layers
@@ -794,10 +795,6 @@ def _sparse_arrays(inputs: SparseInputs) -> tuple[np.ndarray, ...]:
         *own, shared.columns.numpy(), shared.values.numpy(), shared.valid.numpy(),
         inputs.pick.numpy(),
     )  # fmt: skip
-
-
-def _flat(array: np.ndarray) -> np.ndarray:
-    return array.reshape(-1, *array.shape[2:])
 
 
 #: ``sparse_inputs`` of :class:`NextStepDQN`: ``"auto"`` (sparse for wide inputs into a hidden

@@ -536,6 +536,14 @@ class LearnerReplayBuffer(BaseBuffer):
         latest = (memory.pos - 1) % memory.capacity
         return np.where(draws >= 0, memory.window_slots(draws), latest)
 
+    def actions_and_rewards(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Learner (i, t)'s stored actions and rewards in ``slots`` (``[K, B]``), each
+        ``[K, B]``."""
+        memory, i, t = self.memory, self.layout.agent, self.layout.t
+        ring = memory.ring_slots(slots)
+        actions = _flat(memory.actions)[ring, i, t].reshape(slots.shape)
+        return actions, _flat(memory.rewards)[ring, i, t].reshape(slots.shape)
+
     def to_torch(self, array: np.ndarray, copy: bool = True) -> th.Tensor:
         """Never copies: every array of a sample is built fresh for that sample."""
         return super().to_torch(array, copy=False)
@@ -546,8 +554,8 @@ class LearnerReplayBuffer(BaseBuffer):
         """The samples of ``batch_inds`` (``[K, B]`` slots), ``[K, B, ...]`` (``obs`` and
         ``next_obs``, when given, are the inputs already built)."""
         memory, layout = self.memory, self.layout
-        i, t, shape = layout.agent, layout.t, (*batch_inds.shape, 1)
-        ring = memory.ring_slots(batch_inds)
+        shape = (*batch_inds.shape, 1)
+        actions, rewards = self.actions_and_rewards(batch_inds)
         if obs is None:
             obs = self.to_torch(memory.inputs(layout, batch_inds))
         if self.next_layout is None:
@@ -559,10 +567,10 @@ class LearnerReplayBuffer(BaseBuffer):
             dones = np.zeros(shape, dtype=np.float32)
         return ReplayBufferSamples(
             observations=obs,
-            actions=self.to_torch(_flat(memory.actions)[ring, i, t].reshape(shape)),
+            actions=self.to_torch(actions.reshape(shape)),
             next_observations=next_obs,
             dones=self.to_torch(dones),
-            rewards=self.to_torch(_flat(memory.rewards)[ring, i, t].reshape(shape)),
+            rewards=self.to_torch(rewards.reshape(shape)),
             discounts=None,
         )
 
