@@ -35,36 +35,35 @@ RMSPROP, ADAM = 0, 1
 
 
 @njit(cache=True)
+def _add_rows(cols, vals, valid, w1k, out):
+    """``out[r] += vals[m, r] * w1k[cols[m]]`` over the valid columns m (zero values skipped):
+    one seed's first-layer part of the rows ``r`` (minibatch rows or distinct contexts)."""
+    for m in range(cols.shape[0]):
+        if not valid[m]:
+            continue
+        row = w1k[cols[m]]
+        for r in range(vals.shape[1]):
+            x = vals[m, r]
+            if x != 0.0:
+                for j in range(row.shape[0]):
+                    out[r, j] += x * row[j]
+
+
+@njit(cache=True)
 def _first_layer(k, cols, vals, valid, scols, svals, svalid, pick, w1, b1, hp, ctx):
     """Seed k's first-layer pre-activations ``hp [B, H]`` (and the distinct contexts' part,
     ``ctx [D, H]``) of a sparse minibatch."""
-    M, B = vals.shape[1], vals.shape[2]
+    B = vals.shape[2]
     H = b1.shape[1]
     D = svals.shape[2]
     for d in range(D):
         for j in range(H):
             ctx[d, j] = 0.0
-    for m in range(scols.shape[1]):
-        if not svalid[k, m]:
-            continue
-        row = w1[k, scols[k, m]]
-        for d in range(D):
-            x = svals[k, m, d]
-            if x != 0.0:
-                for j in range(H):
-                    ctx[d, j] += x * row[j]
+    _add_rows(scols[k], svals[k], svalid[k], w1[k], ctx)
     for b in range(B):
         for j in range(H):
             hp[b, j] = 0.0
-    for m in range(M):
-        if not valid[k, m]:
-            continue
-        row = w1[k, cols[k, m]]
-        for b in range(B):
-            x = vals[k, m, b]
-            if x != 0.0:
-                for j in range(H):
-                    hp[b, j] += x * row[j]
+    _add_rows(cols[k], vals[k], valid[k], w1[k], hp)
     for b in range(B):
         for j in range(H):
             hp[b, j] += b1[k, j]
