@@ -472,7 +472,7 @@ def budget_words(
             changed = _changed_of_preset(str(names.pop()), configs)
         elif budget == "thesis" and not any(presets):  # what they change of the thesis's
             changed = _changed_from(DEFAULTS, configs)
-            source = "thesis settings:" + source.split(":", 1)[1] if changed else source
+            source = "thesis settings: NOT the thesis budget" if changed else source
         source = source.replace(":", f" with {changed}:", 1) if changed else source
         return f"{source} ({iterations}{seeds})"
     if (low, high) != (DEFAULTS.iterations, DEFAULTS.iterations):
