@@ -45,6 +45,7 @@ from stable_baselines3.dqn.policies import DQNPolicy
 
 from .config import LOSSES
 from .lazy_rmsprop import LazyRMSprop, column_major_
+from .next_values import NextValues
 from .replay import LearnerReplayBuffer, SparseInputs
 from .seed_batch import (
     SeedBatchedDQNPolicy,
@@ -133,6 +134,8 @@ class NextStepDQN(DQN):
         self.last_losses = np.full(len(seeds or [None]), np.nan)
         self._synced: list[tuple[th.Tensor, int]] | None = None  # see target_is_online
         self._sparse = False  # see uses_sparse_inputs
+        self._next_values: NextValues | None = None  # the numba engine's kept successor values
+        self.target_updates = 0  # calls of sync_target (polyak_update writes through .data)
         super().__init__(policy, env, **kwargs)
         self.set_logger(Logger(folder=None, output_formats=[]))  # the trainer logs; SB3 needs one
 
@@ -211,6 +214,7 @@ class NextStepDQN(DQN):
         # The memory is the run's, not the model's: a loaded learner gets none.
         excluded = ["successor", "replay_buffer_kwargs", "last_losses", "sparse_inputs"]
         excluded += ["lazy_rmsprop", "_sparse", "_synced", "engine"]
+        excluded += ["_next_values", "target_updates"]
         return [*super()._excluded_save_params(), *excluded]
 
     def q_values(self, observations: th.Tensor, target: bool = False) -> th.Tensor:
@@ -412,36 +416,24 @@ class NextStepDQN(DQN):
         last = optimizer._lazy[self.q_net.layers[0].weight].numpy() if lazy else None
         last = np.zeros((n_seeds, 0), dtype=np.int64) if last is None else last
         buffer, memory = self.replay_buffer, self.replay_buffer.memory
-        following = None if successor is None else _layer_arrays(successor.q_net_target)
-        online = None
-        if successor is not None and self.double_dqn:
-            online = _layer_arrays(successor.q_net)
-        beta1, beta2 = group.get("betas", (0.9, 0.999))
         losses = np.full((gradient_steps, n_seeds), np.nan)
+        beta1, beta2 = group.get("betas", (0.9, 0.999))
         for step in range(gradient_steps):
             slots = buffer._draw(batch_size, **only)
-            inputs = _input_arrays(memory, buffer.layout, slots)
+            inputs = memory.row_inputs(buffer.layout, slots)
             actions, rewards = buffer.actions_and_rewards(slots)
             if successor is None:
                 targets = rewards
             else:
-                next_inputs = _input_arrays(memory, buffer.next_layout, slots)
-                n_actions = successor.action_space.n
-                next_q = np.empty((*slots.shape, n_actions), dtype=np.float32)
-                engine.q_values(*next_inputs, *following, next_q)
-                picked = next_q
-                if online is not None:
-                    picked = np.empty_like(next_q)
-                    engine.q_values(*next_inputs, *online, picked)
                 targets = np.empty(slots.shape, dtype=np.float32)
                 dones = np.zeros(slots.shape, dtype=np.float32)
-                engine.td_targets(rewards, dones, self.gamma, next_q, picked, online is not None,
+                engine.td_targets(rewards, dones, self.gamma, self._successor_values(slots),
                                   targets)  # fmt: skip
             clock = 0
             if adam or lazy:  # Adam's count after this step; the lazy clock before it
                 clock = self._step_count(optimizer) + (1 if adam else 0)
             engine.td_step(
-                *inputs, actions, targets, mask, *parameters,
+                inputs, actions, targets, mask, *parameters,
                 *(s[0] for s in states), *(s[1] for s in states),
                 last, clock, engine.ADAM if adam else engine.RMSPROP, float(group["lr"]),
                 float(group.get("alpha", 0.0)), float(group["eps"]), float(beta1), float(beta2),
@@ -454,8 +446,39 @@ class NextStepDQN(DQN):
         per_seed = losses.mean(axis=0) if gradient_steps else np.full(n_seeds, np.nan)
         self._record_losses(per_seed, learning)
 
-    def _layer_parameters(self) -> list[th.Tensor]:
-        layers = self.q_net.layers
+    def _successor_values(self, slots: np.ndarray) -> np.ndarray:
+        """The successor's values ``max_a' Qhat(x_{t+1}, a')`` of ``slots`` by the numba engine
+        (double DQN: the target network's value of the online network's choice), kept between
+        target copies (:class:`~sb3_sigma.learning.next_values.NextValues`) where they do not
+        depend on the online network."""
+        from . import engine
+
+        successor, buffer = self.successor, self.replay_buffer
+        n_actions = successor.action_space.n
+        target = _layer_arrays(successor.q_net_target)
+        online = _layer_arrays(successor.q_net) if self.double_dqn else None
+
+        def compute(wanted: np.ndarray) -> np.ndarray:
+            next_inputs = buffer.memory.row_inputs(buffer.next_layout, wanted)
+            next_q = np.empty((*wanted.shape, n_actions), dtype=np.float32)
+            engine.q_values(next_inputs, *target, next_q)
+            picked = next_q
+            if online is not None:
+                picked = np.empty_like(next_q)
+                engine.q_values(next_inputs, *online, picked)
+            values = np.empty(wanted.shape, dtype=np.float32)
+            engine.next_values(next_q, picked, online is not None, values)
+            return values
+
+        if online is not None:  # the online network moves at every step: nothing to keep
+            return compute(slots)
+        if self._next_values is None or self._next_values.memory is not buffer.memory:
+            self._next_values = NextValues(buffer.memory)
+        network = successor._layer_parameters(target=True)
+        return self._next_values.lookup(slots, network, successor.target_updates, compute)
+
+    def _layer_parameters(self, target: bool = False) -> list[th.Tensor]:
+        layers = (self.q_net_target if target else self.q_net).layers
         return [parameter for layer in layers for parameter in (layer.weight, layer.bias)]
 
     @staticmethod
@@ -566,6 +589,7 @@ class NextStepDQN(DQN):
     def sync_target(self) -> None:
         """Update the target network of every seed: copy the online network (``tau = 1``, the
         thesis) or move the target a fraction ``tau`` of the way (SB3's ``polyak_update``)."""
+        self.target_updates += 1
         if self.tau != 1.0:
             polyak_update(self.q_net.parameters(), self.q_net_target.parameters(), self.tau)
             self._synced = None
@@ -761,40 +785,6 @@ def _optimizer_arrays(
     if not adam:
         arrays.append(np.zeros((0,) * arrays[0].ndim, dtype=np.float32))
     return arrays[0], arrays[1]
-
-
-def _input_arrays(memory, layout, slots: np.ndarray) -> tuple[np.ndarray, ...]:
-    """The minibatch inputs of ``layout`` for ``slots`` as the arrays of
-    :func:`engine.td_step`: sparse (:meth:`EpisodeMemory.sparse_inputs`) from
-    :data:`SPARSE_MIN_INPUTS` inputs on, else the dense inputs with every column marked
-    touched, which are cheaper to build there."""
-    if layout.input_size >= SPARSE_MIN_INPUTS:
-        return _sparse_arrays(memory.sparse_inputs(layout, slots))
-    dense = memory.inputs(layout, slots)  # [K, B, n]
-    K, B, n = dense.shape
-    return (
-        np.tile(np.arange(n, dtype=np.int64), (K, 1)),
-        np.ascontiguousarray(dense.transpose(0, 2, 1)),
-        np.ones((K, n), np.bool_), np.zeros((K, 0), np.int64), np.zeros((K, 0, 0), np.float32),
-        np.zeros((K, 0), np.bool_), np.zeros((K, B), np.int64),
-    )  # fmt: skip
-
-
-def _sparse_arrays(inputs: SparseInputs) -> tuple[np.ndarray, ...]:
-    """:class:`~sb3_sigma.learning.replay.SparseInputs` as the arrays of
-    :func:`engine.td_step`: own columns, values, valid; shared columns, values, valid; pick."""
-    own = (inputs.columns.numpy(), inputs.values.numpy(), inputs.valid.numpy())
-    K, _, B = own[1].shape
-    if inputs.shared is None:
-        return (
-            *own, np.zeros((K, 0), np.int64), np.zeros((K, 0, 0), np.float32),
-            np.zeros((K, 0), np.bool_), np.zeros((K, B), np.int64),
-        )  # fmt: skip
-    shared = inputs.shared
-    return (
-        *own, shared.columns.numpy(), shared.values.numpy(), shared.valid.numpy(),
-        inputs.pick.numpy(),
-    )  # fmt: skip
 
 
 #: ``sparse_inputs`` of :class:`NextStepDQN`: ``"auto"`` (sparse for wide inputs into a hidden

@@ -10,10 +10,13 @@ Everything is written in place into the arrays it is given, which are the numpy 
 policy's parameters and of the optimizer's state, so saving, loading and checkpoints see the
 same tensors as on the torch path.
 
-The inputs come as the project's sparse minibatch
-(:class:`~sb3_sigma.learning.replay.SparseInputs`): per seed, its touched columns and their
-values, and each distinct context once (``shared``, ``pick``); narrow dense inputs come as every
-column touched, with no shared part. Zero inputs are skipped. The first layer is held as rows,
+The inputs come as the replay memory stores them (:meth:`EpisodeMemory.row_inputs
+<sb3_sigma.learning.replay.EpisodeMemory.row_inputs>`): each row's history index into the
+history table, and for each of two context parts (sigma_t; the earlier agents' rules) each
+row's distinct context; the table and the contexts in compressed sparse rows (``pointers``,
+``columns``, ``values``), zeros left out. A seed computes each of its distinct contexts' part
+of the first layer once, forward and backward, however many of its rows share it, so a seed's
+numbers never depend on what the other seeds drew. The first layer is held as rows,
 ``w1 [K, in, H]`` (row c: the weights of input c, the column-major layout of
 :func:`~sb3_sigma.learning.lazy_rmsprop.column_major_`); for a linear network the first layer
 is the output layer (``H = A``) and the second layer's arrays are empty.
@@ -34,55 +37,97 @@ from numba import njit
 RMSPROP, ADAM = 0, 1
 
 
-@njit(cache=True)
-def _add_rows(cols, vals, valid, w1k, out):
-    """``out[r] += vals[m, r] * w1k[cols[m]]`` over the valid columns m (zero values skipped):
-    one seed's first-layer part of the rows ``r`` (minibatch rows or distinct contexts)."""
-    for m in range(cols.shape[0]):
-        if not valid[m]:
+@njit(cache=True, inline="always")
+def _context_part(k, pick, pointers, columns, values, w1k, local, row_of, distinct, ctx):
+    """Seed k's distinct contexts of one part, in the order its rows first pick them: ``ctx[d]``
+    their first-layer parts, ``distinct[d]`` which context, ``row_of[b]`` row b's (-1: none);
+    ``local`` (``-1`` for every context on entry) maps contexts to ``d`` until
+    :func:`_forget`. Returns how many."""
+    H = w1k.shape[1]
+    n = 0
+    for b in range(pick.shape[1]):
+        u = pick[k, b]
+        if u < 0:
+            row_of[b] = -1
             continue
-        row = w1k[cols[m]]
-        for r in range(vals.shape[1]):
-            x = vals[m, r]
-            if x != 0.0:
-                for j in range(row.shape[0]):
-                    out[r, j] += x * row[j]
+        d = local[u]
+        if d < 0:
+            d = local[u] = n
+            distinct[n] = u
+            n += 1
+            for j in range(H):
+                ctx[d, j] = 0.0
+            for e in range(pointers[u], pointers[u + 1]):
+                x = values[e]
+                c = columns[e]
+                for j in range(H):
+                    ctx[d, j] += x * w1k[c, j]
+        row_of[b] = d
+    return n
 
 
-@njit(cache=True)
-def _first_layer(k, cols, vals, valid, scols, svals, svalid, pick, w1, b1, hp, ctx):
-    """Seed k's first-layer pre-activations ``hp [B, H]`` (and the distinct contexts' part,
-    ``ctx [D, H]``) of a sparse minibatch."""
-    B = vals.shape[2]
-    H = b1.shape[1]
-    D = svals.shape[2]
-    for d in range(D):
-        for j in range(H):
-            ctx[d, j] = 0.0
-    _add_rows(scols[k], svals[k], svalid[k], w1[k], ctx)
+@njit(cache=True, inline="always")
+def _forget(distinct, n, local):
+    for d in range(n):
+        local[distinct[d]] = -1
+
+
+@njit(cache=True, inline="always")
+def _first_layer(k, rows, w1, b1, hp, scratch):
+    """Seed k's first-layer pre-activations ``hp [B, H]`` of a minibatch ``rows`` (the arrays of
+    :meth:`EpisodeMemory.row_inputs`): the history part, the bias, then each context part.
+    Returns the distinct contexts of both parts (``scratch`` holds them until :func:`_forget`)."""
+    histories, tp, tc, tv, p0, ptr0, col0, val0, p1, ptr1, col1, val1 = rows
+    local0, local1, row0, row1, dist0, dist1, ctx0, ctx1 = scratch
+    B, H = hp.shape
+    w1k = w1[k]
     for b in range(B):
         for j in range(H):
             hp[b, j] = 0.0
-    _add_rows(cols[k], vals[k], valid[k], w1[k], hp)
-    for b in range(B):
+        h = histories[k, b]
+        for e in range(tp[h], tp[h + 1]):
+            x = tv[e]
+            c = tc[e]
+            for j in range(H):
+                hp[b, j] += x * w1k[c, j]
         for j in range(H):
             hp[b, j] += b1[k, j]
-        if D > 0:
-            d = pick[k, b]
+    n0 = _context_part(k, p0, ptr0, col0, val0, w1k, local0, row0, dist0, ctx0)
+    n1 = _context_part(k, p1, ptr1, col1, val1, w1k, local1, row1, dist1, ctx1)
+    for b in range(B):
+        if row0[b] >= 0:
             for j in range(H):
-                hp[b, j] += ctx[d, j]
+                hp[b, j] += ctx0[row0[b], j]
+        if row1[b] >= 0:
+            for j in range(H):
+                hp[b, j] += ctx1[row1[b], j]
+    return n0, n1
 
 
 @njit(cache=True)
-def q_values(cols, vals, valid, scols, svals, svalid, pick, w1, b1, w2, b2, out):
-    """Q-values of every row of every seed, ``out [K, B, A]``, of a sparse minibatch."""
-    K, B = vals.shape[0], vals.shape[2]
+def _scratch(rows, B, H):
+    """The working arrays of :func:`_first_layer`."""
+    n0, n1 = rows[5].shape[0] - 1, rows[9].shape[0] - 1
+    return (
+        np.full(n0, -1, np.int64), np.full(n1, -1, np.int64),
+        np.empty(B, np.int64), np.empty(B, np.int64),
+        np.empty(B, np.int64), np.empty(B, np.int64),
+        np.empty((B, H), np.float32), np.empty((B, H), np.float32),
+    )  # fmt: skip
+
+
+@njit(cache=True)
+def q_values(rows, w1, b1, w2, b2, out):
+    """Q-values of every row of every seed, ``out [K, B, A]``, of a minibatch ``rows``."""
+    K, B = rows[0].shape
     H = b1.shape[1]
     hidden = w2.shape[1] > 0
     hp = np.empty((B, H), dtype=np.float32)
-    ctx = np.empty((svals.shape[2], H), dtype=np.float32)
+    scratch = _scratch(rows, B, H)
     for k in range(K):
-        _first_layer(k, cols, vals, valid, scols, svals, svalid, pick, w1, b1, hp, ctx)
+        n0, n1 = _first_layer(k, rows, w1, b1, hp, scratch)
+        _forget(scratch[4], n0, scratch[0])
+        _forget(scratch[5], n1, scratch[1])
         if not hidden:
             out[k] = hp
             continue
@@ -98,11 +143,10 @@ def q_values(cols, vals, valid, scols, svals, svalid, pick, w1, b1, w2, b2, out)
 
 
 @njit(cache=True)
-def td_targets(rewards, dones, gamma, next_q, next_online, double, out):
-    """``out [K, B] = r + (1 - done) gamma max_a' Qhat(next, a')`` (double DQN: the value of
-    the online network's first best action ``next_online``)."""
+def next_values(next_q, next_online, double, out):
+    """``out [K, B] = max_a' Qhat(next, a')`` (double DQN: the value of the online network's
+    first best action ``next_online``)."""
     K, B, A = next_q.shape
-    g = np.float32(gamma)
     for k in range(K):
         for b in range(B):
             if double:
@@ -116,7 +160,18 @@ def td_targets(rewards, dones, gamma, next_q, next_online, double, out):
                 for a in range(1, A):
                     if next_q[k, b, a] > value:
                         value = next_q[k, b, a]
-            out[k, b] = rewards[k, b] + (np.float32(1.0) - dones[k, b]) * (g * value)
+            out[k, b] = value
+
+
+@njit(cache=True)
+def td_targets(rewards, dones, gamma, values, out):
+    """``out [K, B] = r + (1 - done) gamma v`` for the successor's values ``v``
+    (:func:`next_values`)."""
+    K, B = values.shape
+    g = np.float32(gamma)
+    for k in range(K):
+        for b in range(B):
+            out[k, b] = rewards[k, b] + (np.float32(1.0) - dones[k, b]) * (g * values[k, b])
 
 
 @njit(cache=True)
@@ -144,10 +199,42 @@ def _adam(w, m, v, g, lr, beta1, beta2, eps, step):
         w[j] -= size * (m[j] / (np.sqrt(v[j]) / np.float32(c2) + np.float32(eps)))
 
 
+@njit(cache=True, inline="always")
+def _context_gradient(row_of, dist, n, pointers, columns, values, dh, d_ctx, slot, touched,
+                      n_touched, g):  # fmt: skip
+    """Add one context part's first-layer gradient: each distinct context's summed ``dh`` of
+    the rows that have it, then its columns, in the order the rows first picked them. A column
+    touched for the first time gets the next gradient row (``slot``, ``touched``), zeroed.
+    Returns how many rows are touched now."""
+    B, H = dh.shape
+    for d in range(n):
+        for j in range(H):
+            d_ctx[d, j] = 0.0
+    for b in range(B):
+        d = row_of[b]
+        if d >= 0:
+            for j in range(H):
+                d_ctx[d, j] += dh[b, j]
+    for d in range(n):
+        u = dist[d]
+        for e in range(pointers[u], pointers[u + 1]):
+            c = columns[e]
+            s = slot[c]
+            if s < 0:
+                s = slot[c] = n_touched
+                touched[s] = c
+                n_touched += 1
+                for j in range(H):
+                    g[s, j] = 0.0
+            x = values[e]
+            for j in range(H):
+                g[s, j] += x * d_ctx[d, j]
+    return n_touched
+
+
 @njit(cache=True)
 def td_step(
-    cols, vals, valid, scols, svals, svalid, pick,
-    actions, targets, learning,
+    rows, actions, targets, learning,
     w1, b1, w2, b2,
     v_w1, v_b1, v_w2, v_b2,
     m_w1, m_b1, m_w2, m_b2,
@@ -156,11 +243,7 @@ def td_step(
 ):  # fmt: skip
     """One TD step of every learning seed, in place.
 
-    :param cols: ``int64 [K, M]``, each seed's own (history) columns; ``vals`` ``float32
-        [K, M, B]`` their values, ``valid`` ``bool [K, M]`` (false: padding).
-    :param scols: ``int64 [K, M']``, the shared (context) columns; ``svals`` ``[K, M', D]``
-        the D distinct contexts' values, ``svalid`` ``[K, M']``; ``pick`` ``int64 [K, B]``
-        each row's context (``M' = D = 0``: no context).
+    :param rows: the minibatch, the arrays of :meth:`EpisodeMemory.row_inputs` (a tuple).
     :param actions: ``int64 [K, B]``, the actions taken.
     :param targets: ``float32 [K, B]``, the TD targets.
     :param learning: ``bool [K]``: the seeds that step (the others are left as they were).
@@ -179,33 +262,37 @@ def td_step(
     :param max_grad_norm: clip each seed's gradient to this 2-norm (``inf``: no clipping).
     :param losses: ``float64 [K]``, each seed's mean loss (written for learning seeds).
     """
-    K, M, B = vals.shape
-    M2, D = scols.shape[1], svals.shape[2]
+    histories, tp, tc, tv = rows[0], rows[1], rows[2], rows[3]
+    ptr0, col0, val0, ptr1, col1, val1 = rows[5], rows[6], rows[7], rows[9], rows[10], rows[11]
+    K, B = histories.shape
     n_in, H = w1.shape[1], b1.shape[1]
     hidden = w2.shape[1] > 0
     A = b2.shape[1]
     lazy = last.shape[1] > 0
+    widest = 0  # the most columns one history touches
+    for h in range(tp.shape[0] - 1):
+        widest = max(widest, tp[h + 1] - tp[h])
+    bound = min(n_in, B * widest + col0.shape[0] + col1.shape[0])
     hp = np.empty((B, H), dtype=np.float32)
-    ctx = np.empty((D, H), dtype=np.float32)
+    scratch = _scratch(rows, B, H)
+    local0, local1, row0, row1, dist0, dist1 = scratch[:6]
     dh = np.empty((B, H), dtype=np.float32)
     dq = np.empty(B, dtype=np.float32)
-    g_own = np.empty((M, H), dtype=np.float32)
-    g_shared = np.empty((M2, H), dtype=np.float32)
-    d_ctx = np.empty((D, H), dtype=np.float32)
+    g = np.empty((bound, H), dtype=np.float32)
+    touched = np.empty(bound, dtype=np.int64)
+    d_ctx = np.empty((B, H), dtype=np.float32)
     g_b1 = np.empty(H, dtype=np.float32)
     g_w2 = np.empty((A, H), dtype=np.float32)
     g_b2 = np.empty(A, dtype=np.float32)
     zeros = np.zeros(H, dtype=np.float32)
     slot = np.full(n_in, -1, dtype=np.int64)
-    seen = np.zeros(D, dtype=np.bool_)
-    order = np.zeros(D, dtype=np.int64)
     for k in range(K):
         if not learning[k]:
             if lazy:  # as LazyRMSprop.put_back_seeds: the step it sat out is not a lag
                 for c in range(n_in):
                     last[k, c] += 1
             continue
-        _first_layer(k, cols, vals, valid, scols, svals, svalid, pick, w1, b1, hp, ctx)
+        n0, n1 = _first_layer(k, rows, w1, b1, hp, scratch)
         # the loss and dL/dQ at the action taken (a mean over the minibatch)
         total = 0.0
         for b in range(B):
@@ -253,51 +340,33 @@ def td_step(
         for b in range(B):
             for j in range(H):
                 g_b1[j] += dh[b, j]
-        for m in range(M):
-            for j in range(H):
-                g_own[m, j] = 0.0
-            if not valid[k, m]:
-                continue
-            for b in range(B):
-                x = vals[k, m, b]
-                if x != 0.0:
+        n_t = 0  # gradient rows in use: row slot[c] is input column c's, touched[s] its column
+        for b in range(B):  # the history part, row by row
+            h = histories[k, b]
+            for e in range(tp[h], tp[h + 1]):
+                c = tc[e]
+                s = slot[c]
+                if s < 0:
+                    s = slot[c] = n_t
+                    touched[s] = c
+                    n_t += 1
                     for j in range(H):
-                        g_own[m, j] += x * dh[b, j]
-        n_seen = 0
-        if D > 0:
-            for d in range(D):
-                seen[d] = False
+                        g[s, j] = 0.0
+                x = tv[e]
                 for j in range(H):
-                    d_ctx[d, j] = 0.0
-            for b in range(B):
-                d = pick[k, b]
-                if not seen[d]:  # the contexts in the order the rows first pick them
-                    seen[d] = True
-                    order[n_seen] = d
-                    n_seen += 1
-                for j in range(H):
-                    d_ctx[d, j] += dh[b, j]
-        for m in range(M2):
-            for j in range(H):
-                g_shared[m, j] = 0.0
-            if not svalid[k, m]:
-                continue
-            # summed in the rows' order, not the contexts' labels (which depend on what the
-            # other seeds stored), so a seed's gradient is the same in any batch
-            for i in range(n_seen):
-                d = order[i]
-                x = svals[k, m, d]
-                if x != 0.0:
-                    for j in range(H):
-                        g_shared[m, j] += x * d_ctx[d, j]
+                    g[s, j] += x * dh[b, j]
+        n_t = _context_gradient(row0, dist0, n0, ptr0, col0, val0, dh, d_ctx, slot, touched,
+                                n_t, g)  # fmt: skip
+        n_t = _context_gradient(row1, dist1, n1, ptr1, col1, val1, dh, d_ctx, slot, touched,
+                                n_t, g)  # fmt: skip
+        _forget(dist0, n0, local0)
+        _forget(dist1, n1, local1)
         if max_grad_norm < np.inf:  # torch's clip_grad_norm_ of this seed's gradient
             norm = 0.0
             for j in range(H):
                 norm += np.float64(g_b1[j]) ** 2
-                for m in range(M):
-                    norm += np.float64(g_own[m, j]) ** 2
-                for m in range(M2):
-                    norm += np.float64(g_shared[m, j]) ** 2
+                for s in range(n_t):
+                    norm += np.float64(g[s, j]) ** 2
             if hidden:
                 for a in range(A):
                     norm += np.float64(g_b2[a]) ** 2
@@ -306,49 +375,43 @@ def td_step(
             scale = np.float32(min(1.0, max_grad_norm / (math.sqrt(norm) + 1e-6)))
             if scale < 1.0:
                 g_b1 *= scale
-                g_own *= scale
-                g_shared *= scale
+                g[:n_t] *= scale
                 g_w2 *= scale
                 g_b2 *= scale
         # the optimizer: the first weight by rows, the touched rows from their gradients
-        for m in range(M):
-            if valid[k, m]:
-                slot[cols[k, m]] = m
-        for m in range(M2):
-            if svalid[k, m]:
-                slot[scols[k, m]] = M + m
+        # (indexed in place: a view per row would cost more than the row's arithmetic)
+        a32, c32 = np.float32(alpha), np.float32(1.0 - alpha)
+        lr32, eps32 = np.float32(lr), np.float32(eps)
         if lazy:  # LazyRMSprop: the touched rows only, their missed decays in one factor
+            for s in range(n_t):
+                c = touched[s]
+                decay = np.float32(alpha ** np.float64(clock - last[k, c] + 1))
+                for j in range(H):
+                    x = g[s, j]
+                    v = v_w1[k, c, j] * decay
+                    v = v + c32 * x * x
+                    v_w1[k, c, j] = v
+                    w1[k, c, j] -= lr32 * (x / (np.sqrt(v) + eps32))
+                last[k, c] = clock + 1
+        elif optimizer == RMSPROP:
             for c in range(n_in):
                 s = slot[c]
-                if s < 0:
+                if s < 0:  # a zero gradient only decays the square average
+                    for j in range(H):
+                        v_w1[k, c, j] *= a32
                     continue
-                g = g_own[s] if s < M else g_shared[s - M]
-                decay = np.float32(alpha ** np.float64(clock - last[k, c] + 1))
-                v = v_w1[k, c]
                 for j in range(H):
-                    v[j] *= decay
-                _rmsprop_decayed(w1[k, c], v, g, lr, alpha, eps)
-                last[k, c] = clock + 1
+                    x = g[s, j]
+                    v = v_w1[k, c, j] * a32 + c32 * x * x
+                    v_w1[k, c, j] = v
+                    w1[k, c, j] -= lr32 * (x / (np.sqrt(v) + eps32))
         else:
             for c in range(n_in):
                 s = slot[c]
-                if s >= 0:
-                    g = g_own[s] if s < M else g_shared[s - M]
-                elif optimizer == RMSPROP:  # a zero gradient only decays the square average
-                    v = v_w1[k, c]
-                    for j in range(H):
-                        v[j] *= np.float32(alpha)
-                    continue
-                else:
-                    g = zeros
-                if optimizer == RMSPROP:
-                    _rmsprop(w1[k, c], v_w1[k, c], g, lr, alpha, eps)
-                else:
-                    _adam(w1[k, c], m_w1[k, c], v_w1[k, c], g, lr, beta1, beta2, eps, step)
-        for m in range(M):
-            slot[cols[k, m]] = -1
-        for m in range(M2):
-            slot[scols[k, m]] = -1
+                _adam(w1[k, c], m_w1[k, c], v_w1[k, c], g[s] if s >= 0 else zeros, lr, beta1,
+                      beta2, eps, step)  # fmt: skip
+        for s in range(n_t):
+            slot[touched[s]] = -1
         if optimizer == RMSPROP:
             _rmsprop(b1[k], v_b1[k], g_b1, lr, alpha, eps)
         else:
@@ -363,14 +426,3 @@ def td_step(
                 _rmsprop(b2[k], v_b2[k], g_b2, lr, alpha, eps)
             else:
                 _adam(b2[k], m_b2[k], v_b2[k], g_b2, lr, beta1, beta2, eps, step)
-
-
-@njit(cache=True)
-def _rmsprop_decayed(w, v, g, lr, alpha, eps):
-    """RMSprop on a row whose square average already took its decays: ``v <- v + (1 - alpha)
-    g^2``, then torch's update."""
-    c = np.float32(1.0 - alpha)
-    for j in range(w.shape[0]):
-        x = g[j]
-        v[j] = v[j] + c * x * x
-        w[j] -= np.float32(lr) * (x / (np.sqrt(v[j]) + np.float32(eps)))

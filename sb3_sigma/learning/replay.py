@@ -192,6 +192,45 @@ class ContextColumn:
             parts.append((dense[at], index, block[at, index]))
         return tuple(np.concatenate(arrays) for arrays in zip(*parts, strict=True))
 
+    def csr(
+        self, slots: np.ndarray, width: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The distinct rows of ``slots`` within their first ``width`` columns, each once, in
+        compressed sparse rows: ``(pick, pointers, columns, values)``, where ``pick[j]`` is the
+        distinct row of ``slots[j]`` and distinct row u holds ``values[pointers[u]:pointers[u +
+        1]]`` in the ascending ``columns`` of the same range (zeros left out)."""
+        distinct, first, pick = np.unique(
+            self.slot_entry[slots], return_index=True, return_inverse=True
+        )
+        pool_rows = self.slot_row[slots[first]]
+        dense = pool_rows >= 0
+        sparse_at, dense_at = np.flatnonzero(~dense), np.flatnonzero(dense)
+        order = np.concatenate([sparse_at, dense_at])  # the sparse rows first, then the dense
+        rank = np.empty(len(distinct), dtype=np.int64)
+        rank[order] = np.arange(len(distinct))
+        entries = [self.sparse[int(entry)] for entry in distinct[sparse_at]]
+        lengths = [len(index) for _, index in entries]
+        columns = [index for _, index in entries]
+        values = [value for value, _ in entries]
+        if len(dense_at):
+            block = self.pool[pool_rows[dense_at], :width]
+            at, index = np.nonzero(block)
+            lengths += np.bincount(at, minlength=len(dense_at)).tolist()
+            columns.append(index)
+            values.append(block[at, index])
+        lengths = np.asarray(lengths, dtype=np.int64)
+        columns = np.concatenate([np.zeros(0, np.int64), *columns]).astype(np.int64, copy=False)
+        values = np.concatenate([np.zeros(0, np.float32), *values])
+        if width < self.size and len(sparse_at):
+            keep = columns < width
+            if not keep.all():
+                owner = np.repeat(np.arange(len(lengths)), lengths)
+                lengths = np.bincount(owner[keep], minlength=len(lengths))
+                columns, values = columns[keep], values[keep]
+        pointers = np.zeros(len(lengths) + 1, dtype=np.int64)
+        np.cumsum(lengths, out=pointers[1:])
+        return rank[pick.reshape(-1)], pointers, columns, values
+
     def _sparse_entries(
         self, slots: np.ndarray, rows: np.ndarray, width: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -271,6 +310,10 @@ class EpisodeMemory:
         self.pos = 0
         self.starts = np.zeros(n_seeds, dtype=np.int64)
         self.sizes = np.zeros(n_seeds, dtype=np.int64)
+        # when each slot was last written (a count of writes, distinct for every write), so a
+        # value computed from a slot's episode can tell whether the episode is still there
+        self.stamps = np.full(capacity, -1, dtype=np.int64)
+        self.writes = 0
 
     @property
     def size(self) -> int:
@@ -309,6 +352,7 @@ class EpisodeMemory:
                 for column, step_rows in zip(columns, rows, strict=True):
                     for k in range(self.n_seeds):
                         column.put(k * self.capacity + slot, step_rows[k])
+        self.stamps[slot], self.writes = self.writes, self.writes + 1
         self.pos = (slot + 1) % self.capacity
         np.minimum(self.sizes + 1, self.capacity, out=self.sizes)
 
@@ -347,6 +391,32 @@ class EpisodeMemory:
         if layout.rule_size:
             self.rules[layout.t].gather_into(ring, flat[:, layout.rule_columns])
         return flat.reshape(K, B, layout.input_size)
+
+    def row_inputs(self, layout: InputLayout, slots: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The inputs of :meth:`inputs` as the compiled engine reads them
+        (:mod:`~sb3_sigma.learning.engine`), without forming any ``[K, B, ...]`` block: each
+        row's history index ``[K, B]`` with the history table in compressed sparse rows, then
+        for each context part (sigma_t, then the earlier agents' rules) each row's distinct
+        context ``[K, B]`` (``-1``: the layout has no such part) and the distinct contexts in
+        compressed sparse rows, their columns those of the input.
+
+        :param layout: the input layout of (agent, t).
+        :param slots: ``[K, B]``, one row of slots per seed.
+        """
+        ring = self.ring_slots(slots)
+        histories = _flat(self.histories)[ring, layout.agent, layout.t].reshape(slots.shape)
+        arrays = [histories, *_history_csr(layout.history_table)]
+        for columns, part, size in (
+            (self.sigmas, layout.sigma_columns, layout.sigma_size),
+            (self.rules, layout.rule_columns, layout.rule_size),
+        ):
+            if size:
+                pick, pointers, index, values = columns[layout.t].csr(ring, size)
+                arrays += [pick.reshape(slots.shape), pointers, index + part.start, values]
+            else:
+                arrays += [np.full(slots.shape, -1, np.int64), np.zeros(1, np.int64),
+                           np.zeros(0, np.int64), np.zeros(0, np.float32)]  # fmt: skip
+        return tuple(arrays)
 
     def sparse_inputs(
         self, layout: InputLayout, slots: np.ndarray, max_fraction: float = 1.0
@@ -449,6 +519,9 @@ class EpisodeMemory:
         for name in ("sigmas", "rules"):
             for column, saved in zip(getattr(self, name) or (), state.get(name, ()), strict=True):
                 column.load_state_dict(saved)
+        # every slot holds a new episode now
+        self.stamps[...] = self.writes + np.arange(self.capacity)
+        self.writes += self.capacity
 
 
 class LearnerReplayBuffer(BaseBuffer):
@@ -659,6 +732,24 @@ def _within(inputs: SparseInputs, max_fraction: float, n: int) -> SparseInputs |
     if inputs.shared is not None:
         size += inputs.shared.values.shape[1] * inputs.shared.values.shape[2]
     return None if size > max_fraction * n * rows else inputs
+
+
+def _history_csr(table: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A history table ``[n_histories, width]`` in compressed sparse rows ``(pointers, columns,
+    values)`` (kept per table: a layout's table never changes)."""
+    kept = _HISTORY_CSR.get(id(table))
+    if kept is None or kept[0] is not table:
+        if len(_HISTORY_CSR) >= 256:  # a process that builds many runs keeps only the latest
+            _HISTORY_CSR.clear()
+        at, columns = np.nonzero(table)
+        pointers = np.zeros(len(table) + 1, dtype=np.int64)
+        np.cumsum(np.bincount(at, minlength=len(table)), out=pointers[1:])
+        kept = _HISTORY_CSR[id(table)] = (table, pointers, columns, table[at, columns])
+    return kept[1:]
+
+
+#: :func:`_history_csr` of each table, by its id (with the table, so an id reused is seen).
+_HISTORY_CSR: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
 
 
 def _flat(array: np.ndarray) -> np.ndarray:
