@@ -16,6 +16,8 @@ from sb3_sigma.learning.config import (
     field_name,
     flag,
     from_namespace,
+    is_thesis_budget,
+    thesis_reading,
     to_arguments,
 )
 from sb3_sigma.train import build_parser
@@ -81,6 +83,15 @@ def test_experiment_values_are_coerced_like_flags():
     assert coerce("force_policy", ["OL", "Li", "Li"]) == ["OL", "Li", "Li"]
     with pytest.raises(ConfigError, match="--set: --learning-rate must be a finite number"):
         parse_assignments(["learning-rate=inf"])
+
+
+def test_the_readings_of_what_the_thesis_leaves_open_keep_its_budget():
+    assert is_thesis_budget(RunConfig(weight_init="glorot", empty_history_input="zero"))
+    assert is_thesis_budget(RunConfig(empty_history_input="one-tied"))
+    assert thesis_reading(RunConfig(weight_init="glorot")) == {"weight_init": "glorot"}
+    assert thesis_reading(RunConfig()) == {}
+    assert not is_thesis_budget(RunConfig(rmsprop_alpha=0.9))  # not among the readings
+    assert not is_thesis_budget(RunConfig(weight_init="glorot", eval_interval=500))
 
 
 def test_budget_and_managed_settings_come_from_the_schema():

@@ -356,6 +356,21 @@ def test_budget_labels_cannot_be_misread():
         "thesis settings with eval_interval=500: NOT the thesis budget (300,000 iterations, 8 "
         "seeds)"
     )
+    # a reading of what the thesis leaves open keeps the thesis budget, and is named; the
+    # thesis preset is such a reading
+    read = "thesis settings read with weight_init=glorot, empty_history_input=zero"
+    reading = dict(weight_init="glorot", empty_history_input="zero")
+    assert label(thesis, 50, **reading) == f"{read}, 1,000,000 iterations, 50 seeds"
+    assert label(thesis, 50, "thesis", **load_preset("thesis").settings) == (
+        f"{read}, 1,000,000 iterations, 50 seeds"
+    )
+    assert label(shortened, 8, iterations=300_000, **reading) == (
+        f"{read}, 300,000 of the thesis's 1,000,000 iterations, 8 seeds"
+    )
+    assert label(shortened, 8, iterations=300_000, epsilon=0.2, **reading) == (
+        "thesis settings with epsilon=0.2, weight_init=glorot, empty_history_input=zero: NOT "
+        "the thesis budget (300,000 iterations, 8 seeds)"
+    )
     quick = {"budget": "quick", "thesis_budget": False}
     assert label(quick, 4, iterations=8000, learning_rate=0.01, reward_scale=0.1) == (
         "quick budget: NOT the thesis budget (8,000 iterations, 4 seeds)"

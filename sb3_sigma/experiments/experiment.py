@@ -45,6 +45,7 @@ from ..learning.config import (
     coerce,
     field_name,
     is_thesis_budget,
+    thesis_reading,
 )
 from ..learning.presets import load_preset
 
@@ -477,4 +478,10 @@ def budget_words(
         return f"{source} ({iterations}{seeds})"
     if (low, high) != (DEFAULTS.iterations, DEFAULTS.iterations):
         iterations = f"{iterations} of the thesis's {DEFAULTS.iterations:,}"
-    return f"thesis settings, {iterations} iterations{seeds}"
+    readings: dict[str, set[str]] = {}
+    for config in configs:
+        for key, value in thesis_reading(config).items():
+            readings.setdefault(key, set()).add(str(value))
+    read = ", ".join(f"{key}={'/'.join(sorted(values))}" for key, values in readings.items())
+    read = f" read with {read}" if read else ""
+    return f"thesis settings{read}, {iterations} iterations{seeds}"

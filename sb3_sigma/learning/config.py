@@ -431,9 +431,32 @@ def field_name(key: str) -> str | None:
     return None
 
 
+#: The budget settings the thesis leaves open, with the values that read it: its networks'
+#: initialisation and what the t = 0 learner's empty history is fed (docs/results.md). A run
+#: that changes only these, to these values, has the thesis budget; its labels name the reading.
+THESIS_READINGS: dict[str, tuple] = {
+    "weight_init": ("torch", "glorot"),
+    "empty_history_input": ("one", "zero", "one-tied"),
+}
+
+
 def is_thesis_budget(config: RunConfig) -> bool:
-    """Whether every budget setting has the thesis's value (Table 5.4)."""
-    return all(getattr(config, key) == getattr(DEFAULTS, key) for key in BUDGET_KEYS)
+    """Whether every budget setting has the thesis's value (Table 5.4), or, where the thesis
+    leaves it open, one of its readings (:data:`THESIS_READINGS`)."""
+    return all(
+        getattr(config, key) == getattr(DEFAULTS, key)
+        or getattr(config, key) in THESIS_READINGS.get(key, ())
+        for key in BUDGET_KEYS
+    )
+
+
+def thesis_reading(config: RunConfig) -> dict[str, Any]:
+    """The settings of :data:`THESIS_READINGS` in which ``config`` differs from the defaults."""
+    return {
+        key: getattr(config, key)
+        for key in THESIS_READINGS
+        if getattr(config, key) != getattr(DEFAULTS, key)
+    }
 
 
 # --- values -----------------------------------------------------------------------------------
