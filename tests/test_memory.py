@@ -129,3 +129,55 @@ def test_seeds_keep_their_own_episodes_and_share_stored_contexts():
             memory.histories[k, slots[k], 1, 1], memory.sigmas[1].gather(k * 4 + slots[k])
         )
         np.testing.assert_array_equal(batch[k], expected)
+
+
+def sparse_rows(rng: np.random.Generator, n: int, size: int) -> list[np.ndarray]:
+    rows = []
+    for _ in range(n):
+        row = np.zeros(size, dtype=np.float32)
+        row[rng.choice(size, size=rng.integers(1, 6), replace=False)] = rng.random(1) + 0.5
+        rows.append(row)
+    return rows
+
+
+def test_sparse_rows_live_in_an_arena_that_is_compacted_as_rows_are_released():
+    rng = np.random.default_rng(1)
+    column = ContextColumn(capacity=8, size=200)
+    held = {}
+    for step, row in enumerate(sparse_rows(rng, 3_000, 200)):
+        slot = step % 8
+        column.put(slot, row)
+        held[slot] = row
+    assert column.arena_live == sum(int(np.count_nonzero(row)) for row in held.values())
+    assert len(column.arena_values) <= 1024  # compacted, never grown past what 8 rows need
+    assert column.nbytes == 8 * column.arena_live
+    slots = np.array([7, 0, 3, 3])
+    np.testing.assert_array_equal(column.gather(slots), np.stack([held[s] for s in slots]))
+    pick, pointers, columns, values = column.csr(slots, 200)
+    assert pick[2] == pick[3] and len(pointers) == 4  # three distinct rows
+    for j, s in enumerate(slots):
+        part = slice(pointers[pick[j]], pointers[pick[j] + 1])
+        np.testing.assert_array_equal(columns[part], np.flatnonzero(held[s]))
+        np.testing.assert_array_equal(values[part], held[s][np.flatnonzero(held[s])])
+
+
+def test_a_checkpoint_with_each_sparse_row_as_its_own_arrays_still_loads():
+    rng = np.random.default_rng(2)
+    rows = sparse_rows(rng, 4, 50)
+    column = ContextColumn(capacity=4, size=50)
+    for slot, row in enumerate(rows):
+        column.put(slot, row)
+    state = column.state_dict()
+    for key in ("slot_record", "sparse_record", "record_start", "record_length", "free_records"):
+        del state[key]
+    for key in ("arena_columns", "arena_values", "arena_end", "arena_live"):
+        del state[key]
+    state["sparse"] = {  # the former layout: entry -> (values, int32 columns)
+        entry: (row[np.flatnonzero(row)], np.flatnonzero(row).astype(np.int32))
+        for entry, row in enumerate(rows)
+    }
+    loaded = ContextColumn(capacity=4, size=50)
+    loaded.load_state_dict(state)
+    np.testing.assert_array_equal(loaded.gather(np.arange(4)), np.stack(rows))
+    loaded.put(0, rows[1])  # and goes on storing
+    np.testing.assert_array_equal(loaded.gather(np.array([0, 1])), np.stack([rows[1], rows[1]]))

@@ -105,10 +105,18 @@ class ContextColumn:
         self.size = size
         self.slot_entry = np.full(capacity, -1, dtype=np.int64)
         self.slot_row = np.full(capacity, -1, dtype=np.int64)  # pool row of dense slots
+        self.slot_record = np.full(capacity, -1, dtype=np.int64)  # record of sparse slots
         self.pool = np.zeros((0, size), dtype=np.float32)
         self.free_rows: list[int] = []
         self.dense_row: dict[int, int] = {}
-        self.sparse: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # sparse rows: record r holds arena_columns/arena_values[start[r]:start[r] + length[r]]
+        self.sparse_record: dict[int, int] = {}
+        self.record_start = np.zeros(0, dtype=np.int64)
+        self.record_length = np.zeros(0, dtype=np.int64)
+        self.free_records: list[int] = []
+        self.arena_columns = np.zeros(0, dtype=np.int32)
+        self.arena_values = np.zeros(0, dtype=np.float32)
+        self.arena_end = self.arena_live = 0
         self.refcount: dict[int, int] = {}
         self.by_digest: dict[bytes, int] = {}
         self.digest_of: dict[int, bytes] = {}
@@ -126,12 +134,13 @@ class ContextColumn:
         self.release(slot)
         self.slot_entry[slot] = entry
         self.slot_row[slot] = self.dense_row.get(entry, -1)
+        self.slot_record[slot] = self.sparse_record.get(entry, -1)
 
     def _new_entry(self, row: np.ndarray) -> int:
         entry, self.next_id = self.next_id, self.next_id + 1
         nonzero = np.flatnonzero(row)
         if 4 * len(nonzero) <= self.size:
-            self.sparse[entry] = (row[nonzero], nonzero.astype(np.int32))
+            self.sparse_record[entry] = self._new_record(nonzero, row[nonzero])
         else:
             if not self.free_rows:
                 grown = max(16, 2 * len(self.pool))
@@ -144,18 +153,58 @@ class ContextColumn:
         self.refcount[entry] = 0
         return entry
 
+    def _new_record(self, columns: np.ndarray, values: np.ndarray) -> int:
+        """A record of the arena holding a sparse row's ``columns`` and ``values``."""
+        if not self.free_records:
+            grown = max(16, 2 * len(self.record_start))
+            self.free_records = list(range(grown - 1, len(self.record_start) - 1, -1))
+            self.record_start = np.resize(self.record_start, grown)
+            self.record_length = np.resize(self.record_length, grown)
+        n = len(columns)
+        if self.arena_end + n > len(self.arena_values):
+            self._compact(n)
+        record, start = self.free_records.pop(), self.arena_end
+        self.arena_columns[start : start + n] = columns
+        self.arena_values[start : start + n] = values
+        self.record_start[record], self.record_length[record] = start, n
+        self.arena_end += n
+        self.arena_live += n
+        return record
+
+    def _compact(self, extra: int) -> None:
+        """Move the live records to the front of the arena, with room for ``extra`` more
+        entries (growing it when less than half of it would be free)."""
+        records = np.fromiter(self.sparse_record.values(), dtype=np.int64)
+        lengths = self.record_length[records]
+        starts = np.zeros(len(records), dtype=np.int64)
+        np.cumsum(lengths[:-1], out=starts[1:])
+        take = _ranges(self.record_start[records], lengths)
+        size = len(self.arena_values)
+        if 2 * (self.arena_live + extra) > size:
+            size = max(1024, 2 * (self.arena_live + extra))
+        columns, values = np.zeros(size, np.int32), np.zeros(size, np.float32)
+        columns[: len(take)], values[: len(take)] = (
+            self.arena_columns[take],
+            self.arena_values[take],
+        )
+        self.arena_columns, self.arena_values = columns, values
+        self.record_start[records] = starts
+        self.arena_end = len(take)
+
     def release(self, slot: int) -> None:
         entry = int(self.slot_entry[slot])
         if entry < 0:
             return
-        self.slot_entry[slot] = self.slot_row[slot] = -1
+        self.slot_entry[slot] = self.slot_row[slot] = self.slot_record[slot] = -1
         self.refcount[entry] -= 1
         if self.refcount[entry] == 0:
             del self.refcount[entry], self.by_digest[self.digest_of.pop(entry)]
             if entry in self.dense_row:
                 self.free_rows.append(self.dense_row.pop(entry))
             else:
-                del self.sparse[entry]
+                record = self.sparse_record.pop(entry)
+                self.free_records.append(record)
+                self.arena_live -= int(self.record_length[record])
 
     def gather(self, slots: np.ndarray) -> np.ndarray:
         """Dense rows of ``slots``, ``float32 [len(slots), size]``."""
@@ -208,19 +257,18 @@ class ContextColumn:
         order = np.concatenate([sparse_at, dense_at])  # the sparse rows first, then the dense
         rank = np.empty(len(distinct), dtype=np.int64)
         rank[order] = np.arange(len(distinct))
-        entries = [self.sparse[int(entry)] for entry in distinct[sparse_at]]
-        lengths = [len(index) for _, index in entries]
-        columns = [index for _, index in entries]
-        values = [value for value, _ in entries]
+        records = self.slot_record[slots[first[sparse_at]]]
+        take = _ranges(self.record_start[records], self.record_length[records])
+        lengths = [self.record_length[records]]
+        columns = [self.arena_columns[take].astype(np.int64)]
+        values = [self.arena_values[take]]
         if len(dense_at):
             block = self.pool[pool_rows[dense_at], :width]
             at, index = np.nonzero(block)
-            lengths += np.bincount(at, minlength=len(dense_at)).tolist()
+            lengths.append(np.bincount(at, minlength=len(dense_at)))
             columns.append(index)
             values.append(block[at, index])
-        lengths = np.asarray(lengths, dtype=np.int64)
-        columns = np.concatenate([np.zeros(0, np.int64), *columns]).astype(np.int64, copy=False)
-        values = np.concatenate([np.zeros(0, np.float32), *values])
+        lengths, columns, values = (np.concatenate(part) for part in (lengths, columns, values))
         if width < self.size and len(sparse_at):
             keep = columns < width
             if not keep.all():
@@ -235,17 +283,12 @@ class ContextColumn:
         self, slots: np.ndarray, rows: np.ndarray, width: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(row, column, value)`` of the sparse rows ``rows`` of ``slots`` within the first
-        ``width`` columns; each distinct entry is read once, then repeated for its rows."""
-        distinct, of_row = np.unique(self.slot_entry[slots[rows]], return_inverse=True)
-        entries = [self.sparse[int(entry)] for entry in distinct]
-        lengths = np.array([len(i) for _, i in entries], dtype=np.int64)
-        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-        row_lengths = lengths[of_row]
-        ends = np.cumsum(row_lengths)
-        at = np.repeat(rows, row_lengths)
-        take = np.arange(ends[-1]) + np.repeat(starts[of_row] - (ends - row_lengths), row_lengths)
-        index = np.concatenate([i for _, i in entries])[take]
-        values = np.concatenate([v for v, _ in entries])[take]
+        ``width`` columns, read from the arena."""
+        records = self.slot_record[slots[rows]]
+        lengths = self.record_length[records]
+        take = _ranges(self.record_start[records], lengths)
+        at = np.repeat(rows, lengths)
+        index, values = self.arena_columns[take], self.arena_values[take]
         keep = index < width
         if not keep.all():
             at, index, values = at[keep], index[keep], values[keep]
@@ -253,19 +296,42 @@ class ContextColumn:
 
     @property
     def nbytes(self) -> int:
-        """Bytes held by the stored rows (the pool counts whole, with its free rows)."""
-        return self.pool.nbytes + sum(v.nbytes + i.nbytes for v, i in self.sparse.values())
+        """Bytes held by the stored rows (the pool counts whole, with its free rows; the sparse
+        rows by their entries, a value and an int32 column each)."""
+        return self.pool.nbytes + 8 * self.arena_live
 
     def state_dict(self) -> dict:
-        return {key: getattr(self, key) for key in self._STATE}
+        self._compact(0)  # no dead entries in a checkpoint
+        state = {key: getattr(self, key) for key in self._STATE}
+        state["arena_columns"] = self.arena_columns[: self.arena_end].copy()
+        state["arena_values"] = self.arena_values[: self.arena_end].copy()
+        return state
 
     def load_state_dict(self, state: dict) -> None:
+        if "sparse" in state:  # a checkpoint that kept each sparse row as its own arrays
+            state = dict(state)
+            sparse = state.pop("sparse")
+            self.sparse_record, self.free_records = {}, []
+            self.record_start = self.record_length = np.zeros(0, dtype=np.int64)
+            self.arena_columns = np.zeros(0, dtype=np.int32)
+            self.arena_values = np.zeros(0, dtype=np.float32)
+            self.arena_end = self.arena_live = 0
+            for entry, (values, columns) in sparse.items():
+                self.sparse_record[entry] = self._new_record(columns, values)
+            records = [self.sparse_record.get(int(e), -1) for e in state["slot_entry"]]
+            state["slot_record"] = np.asarray(records, dtype=np.int64)
+            keys = [key for key in self._STATE if key in state]
+            state.update({key: getattr(self, key) for key in self._STATE if key not in keys})
         for key in self._STATE:
             setattr(self, key, state[key])
+        self.arena_columns = self.arena_columns.copy()  # room to grow in place
+        self.arena_values = self.arena_values.copy()
 
     _STATE = (
-        "slot_entry", "slot_row", "pool", "free_rows", "dense_row", "sparse", "refcount",
-        "by_digest", "digest_of", "next_id",
+        "slot_entry", "slot_row", "slot_record", "pool", "free_rows", "dense_row",
+        "sparse_record", "record_start", "record_length", "free_records", "arena_columns",
+        "arena_values", "arena_end", "arena_live", "refcount", "by_digest", "digest_of",
+        "next_id",
     )  # fmt: skip
 
 
@@ -715,6 +781,13 @@ def _whole(
         th.from_numpy(columns), th.from_numpy(values.transpose(0, 2, 1).copy()),
         th.ones((K, size), dtype=th.bool), n,
     )  # fmt: skip
+
+
+def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """The indices ``starts[i], ..., starts[i] + lengths[i] - 1`` of every i, in order."""
+    ends = np.cumsum(lengths)
+    total = int(ends[-1]) if len(ends) else 0
+    return np.arange(total) + np.repeat(starts - (ends - lengths), lengths)
 
 
 def _per_seed(owner: np.ndarray, K: int) -> tuple[np.ndarray, np.ndarray]:
