@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from numba import njit
 from stable_baselines3.common.buffers import BaseBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
@@ -248,36 +249,11 @@ class ContextColumn:
         compressed sparse rows: ``(pick, pointers, columns, values)``, where ``pick[j]`` is the
         distinct row of ``slots[j]`` and distinct row u holds ``values[pointers[u]:pointers[u +
         1]]`` in the ascending ``columns`` of the same range (zeros left out)."""
-        distinct, first, pick = np.unique(
-            self.slot_entry[slots], return_index=True, return_inverse=True
-        )
-        pool_rows = self.slot_row[slots[first]]
-        dense = pool_rows >= 0
-        sparse_at, dense_at = np.flatnonzero(~dense), np.flatnonzero(dense)
-        order = np.concatenate([sparse_at, dense_at])  # the sparse rows first, then the dense
-        rank = np.empty(len(distinct), dtype=np.int64)
-        rank[order] = np.arange(len(distinct))
-        records = self.slot_record[slots[first[sparse_at]]]
-        take = _ranges(self.record_start[records], self.record_length[records])
-        lengths = [self.record_length[records]]
-        columns = [self.arena_columns[take].astype(np.int64)]
-        values = [self.arena_values[take]]
-        if len(dense_at):
-            block = self.pool[pool_rows[dense_at], :width]
-            at, index = np.nonzero(block)
-            lengths.append(np.bincount(at, minlength=len(dense_at)))
-            columns.append(index)
-            values.append(block[at, index])
-        lengths, columns, values = (np.concatenate(part) for part in (lengths, columns, values))
-        if width < self.size and len(sparse_at):
-            keep = columns < width
-            if not keep.all():
-                owner = np.repeat(np.arange(len(lengths)), lengths)
-                lengths = np.bincount(owner[keep], minlength=len(lengths))
-                columns, values = columns[keep], values[keep]
-        pointers = np.zeros(len(lengths) + 1, dtype=np.int64)
-        np.cumsum(lengths, out=pointers[1:])
-        return rank[pick.reshape(-1)], pointers, columns, values
+        return _csr(
+            self.slot_entry[slots], self.slot_record[slots], self.slot_row[slots],
+            self.record_start, self.record_length, self.arena_columns, self.arena_values,
+            self.pool, width,
+        )  # fmt: skip
 
     def _sparse_entries(
         self, slots: np.ndarray, rows: np.ndarray, width: int
@@ -781,6 +757,50 @@ def _whole(
         th.from_numpy(columns), th.from_numpy(values.transpose(0, 2, 1).copy()),
         th.ones((K, size), dtype=th.bool), n,
     )  # fmt: skip
+
+
+@njit(cache=True)
+def _csr(entries, records, pool_rows, starts, lengths, arena_columns, arena_values, pool, width):
+    """:meth:`ContextColumn.csr` of the rows with ``entries`` (their arena ``records``, or their
+    ``pool_rows`` when stored dense)."""
+    n = entries.shape[0]
+    order = np.argsort(entries, kind="mergesort")  # stable: a row's first slot comes first
+    pick = np.empty(n, dtype=np.int64)
+    first = np.empty(n, dtype=np.int64)
+    n_distinct = 0
+    for i in range(n):
+        j = order[i]
+        if i == 0 or entries[j] != entries[order[i - 1]]:
+            first[n_distinct] = j
+            n_distinct += 1
+        pick[j] = n_distinct - 1
+    pointers = np.zeros(n_distinct + 1, dtype=np.int64)
+    for d in range(n_distinct):
+        count, r = 0, records[first[d]]
+        if r >= 0:
+            for e in range(starts[r], starts[r] + lengths[r]):
+                count += arena_columns[e] < width
+        else:
+            row = pool[pool_rows[first[d]]]
+            for c in range(width):
+                count += row[c] != 0.0
+        pointers[d + 1] = pointers[d] + count
+    columns = np.empty(pointers[n_distinct], dtype=np.int64)
+    values = np.empty(pointers[n_distinct], dtype=np.float32)
+    for d in range(n_distinct):
+        at, r = pointers[d], records[first[d]]
+        if r >= 0:
+            for e in range(starts[r], starts[r] + lengths[r]):
+                if arena_columns[e] < width:
+                    columns[at], values[at] = arena_columns[e], arena_values[e]
+                    at += 1
+        else:
+            row = pool[pool_rows[first[d]]]
+            for c in range(width):
+                if row[c] != 0.0:
+                    columns[at], values[at] = c, row[c]
+                    at += 1
+    return pick, pointers, columns, values
 
 
 def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
