@@ -30,10 +30,12 @@ actions/observations of agent i, ``JA``/``JO`` joint actions/observations,
 * **history tables**: each view's one-hot table ``[n_aoh_i(t), t (A_i + O_i)]`` float32 (plus
   the int64 digits of the largest while it is built), each view's own fixed simulation policy
   (float64 rules of every agent and step) and its observation space (about 14 bytes per input).
-* **replay memory**: int64 histories and actions and float32 rewards ``[capacity, n, h]``, and
-  per step and context (sigma_t, and the rules of agents 0..n-2 for sigma-delta) a
-  ``ContextColumn``: two int64 slot arrays and every distinct row once, sparsely
-  (8 bytes per non-zero plus Python objects) when at most a quarter of it can be non-zero, else in
+* **replay memory**: int64 histories and actions and float32 rewards ``[capacity, n, h]``, an
+  int64 write stamp per slot, with ``--engine numba`` each learner's kept successor values
+  (float32 and an int64 stamp per slot), and per step and context (sigma_t, and the rules of
+  agents 0..n-2 for sigma-delta) a ``ContextColumn``: three int64 slot arrays and every distinct
+  row once, sparsely (8 bytes per non-zero in an arena that may be half free, plus Python
+  objects) when at most a quarter of it can be non-zero, else in
   a dense float32 pool of 16 * 2^k rows that grows by doubling (1.5 times its final size while it
   grows). How many rows are distinct cannot be known from the sizes; the bound used is
   documented at :data:`DISTINCT_FRACTION`.
@@ -272,9 +274,9 @@ def _pool_rows(rows: int) -> int:
 
 def _column(config, size: int, rows: int, nonzero: int) -> tuple[int, int]:
     """(steady bytes, extra bytes while growing) of one ``ContextColumn``."""
-    slots = 2 * I64 * config.buffer_size
-    if 4 * nonzero <= size:  # sparse: values float32 + indices int32
-        return slots + rows * (8 * nonzero + ROW_OVERHEAD_BYTES), 0
+    slots = 3 * I64 * config.buffer_size
+    if 4 * nonzero <= size:  # sparse: values float32 + indices int32, in an arena up to half free
+        return slots + rows * (16 * nonzero + ROW_OVERHEAD_BYTES), 0
     pool = _pool_rows(rows)
     steady = slots + F32 * size * pool + rows * ROW_OVERHEAD_BYTES + 40 * pool
     return steady, F32 * size * pool // 2  # the old pool while the doubled one is written
@@ -282,7 +284,9 @@ def _column(config, size: int, rows: int, nonzero: int) -> tuple[int, int]:
 
 def _replay(problem, config) -> int:
     h, n, capacity = config.horizon, problem.n_agents, config.buffer_size
-    total = (2 * I64 + F32) * capacity * n * h
+    total = (2 * I64 + F32) * capacity * n * h + I64 * capacity  # and each slot's write stamp
+    if config.resolved_engine == "numba":  # each learner's kept successor values and their stamps
+        total += (F32 + I64) * capacity * n * (h - 1)
     deterministic = config.exploration in _DETERMINISTIC
     columns = []
     if config.uses_sigma:
