@@ -200,23 +200,13 @@ def _adam(w, m, v, g, lr, beta1, beta2, eps, step):
 
 
 @njit(cache=True, inline="always")
-def _context_gradient(row_of, dist, n, pointers, columns, values, dh, d_ctx, slot, touched,
-                      n_touched, g):  # fmt: skip
-    """Add one context part's first-layer gradient: each distinct context's summed ``dh`` of
-    the rows that have it, then its columns, in the order the rows first picked them. A column
-    touched for the first time gets the next gradient row (``slot``, ``touched``), zeroed.
-    Returns how many rows are touched now."""
-    B, H = dh.shape
-    for d in range(n):
-        for j in range(H):
-            d_ctx[d, j] = 0.0
-    for b in range(B):
-        d = row_of[b]
-        if d >= 0:
-            for j in range(H):
-                d_ctx[d, j] += dh[b, j]
-    for d in range(n):
-        u = dist[d]
+def _accumulate(items, n, pointers, columns, values, grad, slot, touched, n_touched, g):
+    """Add ``x * grad[i]`` to the gradient row of every column of compressed sparse row
+    ``items[i]``, for ``i < n`` in order. A column touched for the first time gets the next
+    gradient row (``slot``, ``touched``), zeroed. Returns how many rows are touched now."""
+    H = g.shape[1]
+    for i in range(n):
+        u = items[i]
         for e in range(pointers[u], pointers[u + 1]):
             c = columns[e]
             s = slot[c]
@@ -228,8 +218,26 @@ def _context_gradient(row_of, dist, n, pointers, columns, values, dh, d_ctx, slo
                     g[s, j] = 0.0
             x = values[e]
             for j in range(H):
-                g[s, j] += x * d_ctx[d, j]
+                g[s, j] += x * grad[i, j]
     return n_touched
+
+
+@njit(cache=True, inline="always")
+def _context_gradient(row_of, dist, n, pointers, columns, values, dh, d_ctx, slot, touched,
+                      n_touched, g):  # fmt: skip
+    """Add one context part's first-layer gradient: each distinct context's summed ``dh`` of
+    the rows that have it, then its columns, in the order the rows first picked them
+    (:func:`_accumulate`). Returns how many rows are touched now."""
+    B, H = dh.shape
+    for d in range(n):
+        for j in range(H):
+            d_ctx[d, j] = 0.0
+    for b in range(B):
+        d = row_of[b]
+        if d >= 0:
+            for j in range(H):
+                d_ctx[d, j] += dh[b, j]
+    return _accumulate(dist, n, pointers, columns, values, d_ctx, slot, touched, n_touched, g)
 
 
 @njit(cache=True)
@@ -340,21 +348,9 @@ def td_step(
         for b in range(B):
             for j in range(H):
                 g_b1[j] += dh[b, j]
-        n_t = 0  # gradient rows in use: row slot[c] is input column c's, touched[s] its column
-        for b in range(B):  # the history part, row by row
-            h = histories[k, b]
-            for e in range(tp[h], tp[h + 1]):
-                c = tc[e]
-                s = slot[c]
-                if s < 0:
-                    s = slot[c] = n_t
-                    touched[s] = c
-                    n_t += 1
-                    for j in range(H):
-                        g[s, j] = 0.0
-                x = tv[e]
-                for j in range(H):
-                    g[s, j] += x * dh[b, j]
+        # gradient rows in use: row slot[c] is input column c's, touched[s] its column; the
+        # history part row by row, then each context part
+        n_t = _accumulate(histories[k], B, tp, tc, tv, dh, slot, touched, 0, g)
         n_t = _context_gradient(row0, dist0, n0, ptr0, col0, val0, dh, d_ctx, slot, touched,
                                 n_t, g)  # fmt: skip
         n_t = _context_gradient(row1, dist1, n1, ptr1, col1, val1, dh, d_ctx, slot, touched,
