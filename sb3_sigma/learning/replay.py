@@ -110,7 +110,15 @@ class ContextColumn:
         self.pool = np.zeros((0, size), dtype=np.float32)
         self.free_rows: list[int] = []
         self.dense_row: dict[int, int] = {}
-        # sparse rows: record r holds arena_columns/arena_values[start[r]:start[r] + length[r]]
+        self._empty_arena()
+        self.refcount: dict[int, int] = {}
+        self.by_digest: dict[bytes, int] = {}
+        self.digest_of: dict[int, bytes] = {}
+        self.next_id = 0
+
+    def _empty_arena(self) -> None:
+        """No sparse rows: record r holds ``arena_columns`` and ``arena_values`` from
+        ``record_start[r]``, ``record_length[r]`` of them."""
         self.sparse_record: dict[int, int] = {}
         self.record_start = np.zeros(0, dtype=np.int64)
         self.record_length = np.zeros(0, dtype=np.int64)
@@ -118,10 +126,6 @@ class ContextColumn:
         self.arena_columns = np.zeros(0, dtype=np.int32)
         self.arena_values = np.zeros(0, dtype=np.float32)
         self.arena_end = self.arena_live = 0
-        self.refcount: dict[int, int] = {}
-        self.by_digest: dict[bytes, int] = {}
-        self.digest_of: dict[int, bytes] = {}
-        self.next_id = 0
 
     def put(self, slot: int, row: np.ndarray) -> None:
         """Store ``row`` in ``slot``, replacing (and releasing) what the slot held."""
@@ -286,18 +290,12 @@ class ContextColumn:
     def load_state_dict(self, state: dict) -> None:
         if "sparse" in state:  # a checkpoint that kept each sparse row as its own arrays
             state = dict(state)
-            sparse = state.pop("sparse")
-            self.sparse_record, self.free_records = {}, []
-            self.record_start = self.record_length = np.zeros(0, dtype=np.int64)
-            self.arena_columns = np.zeros(0, dtype=np.int32)
-            self.arena_values = np.zeros(0, dtype=np.float32)
-            self.arena_end = self.arena_live = 0
-            for entry, (values, columns) in sparse.items():
+            self._empty_arena()
+            for entry, (values, columns) in state.pop("sparse").items():
                 self.sparse_record[entry] = self._new_record(columns, values)
             records = [self.sparse_record.get(int(e), -1) for e in state["slot_entry"]]
             state["slot_record"] = np.asarray(records, dtype=np.int64)
-            keys = [key for key in self._STATE if key in state]
-            state.update({key: getattr(self, key) for key in self._STATE if key not in keys})
+            state.update({key: getattr(self, key) for key in self._STATE if key not in state})
         for key in self._STATE:
             setattr(self, key, state[key])
         self.arena_columns = self.arena_columns.copy()  # room to grow in place
