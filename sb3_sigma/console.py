@@ -92,6 +92,22 @@ def signal_handlers(handlers: Mapping[int, Any]) -> Iterator[None]:
             signal.signal(signum, handler)
 
 
+@contextmanager
+def signals_held(signums: Sequence[int] = (signal.SIGINT, signal.SIGTERM)) -> Iterator[None]:
+    """Hold ``signums`` while the block runs and deliver them after it, to the handlers that were
+    installed: Ctrl-C never lands inside a write that cannot be interrupted cleanly (``torch.save``
+    turns a ``KeyboardInterrupt`` in the middle of its zip into a ``RuntimeError``). Outside the
+    main thread the block runs as it is.
+
+    :param signums: the signals to hold.
+    """
+    held: list[int] = []
+    with signal_handlers({signum: lambda signum, frame: held.append(signum) for signum in signums}):
+        yield
+    for signum in dict.fromkeys(held):
+        signal.raise_signal(signum)
+
+
 class ArgumentParser(argparse.ArgumentParser):
     """An ``argparse`` parser whose errors raise :class:`~sb3_sigma.errors.UsageError`."""
 

@@ -262,6 +262,45 @@ def test_signal_handlers_are_installed_for_the_block_and_put_back():
     assert signal.getsignal(signal.SIGTERM) == before[0]
 
 
+def test_ctrl_c_inside_a_model_write_lands_after_the_whole_file_is_in_place(tmp_path):
+    """torch.save turns a KeyboardInterrupt inside its zip into a RuntimeError (and leaves half a
+    file): the run folder holds Ctrl-C during each write and raises it after the rename."""
+    import os
+    import signal
+
+    import torch as th
+
+    from sb3_sigma.console import signals_held
+    from sb3_sigma.learning.runs import RunFolder
+
+    class Learner:
+        def save_seed(self, k, path):
+            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C while the file is being written
+            th.save({"k": k, "w": th.arange(1000.0)}, path)
+
+    run = RunFolder(tmp_path / "run")
+    with pytest.raises(KeyboardInterrupt):
+        run.save_models([[Learner(), Learner()]], k=3)
+    saved = sorted(p.name for p in run.models.iterdir())
+    assert saved == ["agent0_t0.zip"]  # the first write finished; the second never started
+    assert th.load(run.model(0, 0), weights_only=True)["k"] == 3
+
+    held = []
+    with signal_handlers_recording(held), signals_held([signal.SIGTERM]):
+        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert held == []  # not delivered inside the block
+    assert held == [signal.SIGTERM]  # delivered once after it, to the handler installed before
+
+
+def signal_handlers_recording(received: list):
+    import signal
+
+    from sb3_sigma.console import signal_handlers
+
+    return signal_handlers({signal.SIGTERM: lambda signum, frame: received.append(signum)})
+
+
 def test_lenient_flag_loads_madp_example():
     example = PROBLEMS / "example.dpomdp"
     if not example.is_file():

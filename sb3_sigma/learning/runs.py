@@ -25,6 +25,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..console import signals_held
 from ..errors import ConfigError, RunError
 from .config import RunConfig
 
@@ -126,14 +127,15 @@ class RunFolder:
     def save_models(self, learners: Sequence[Sequence], k: int = 0, best: bool = False) -> None:
         """Seed ``k``'s networks (of learners holding a batch of seeds), one standard SB3 zip
         per (agent, timestep), each replaced atomically: into ``models/``, or with ``best``
-        into ``best_models/``."""
+        into ``best_models/``. Ctrl-C or SIGTERM during a file's write is delivered after it."""
         (self.best_models if best else self.models).mkdir(parents=True, exist_ok=True)
         for i, chain in enumerate(learners):
             for t, learner in enumerate(chain):
                 final = self.model(i, t, best)
                 partial = final.with_name(final.stem + ".partial.zip")
-                learner.save_seed(k, partial)
-                os.replace(partial, final)
+                with signals_held():
+                    learner.save_seed(k, partial)
+                    os.replace(partial, final)
 
     def write_progress(self, iteration: int, total: int, iterations_per_second: float) -> None:
         """Replace ``progress.json``: the iteration reached, of ``total``, at this speed."""
@@ -157,15 +159,17 @@ class RunFolder:
 
     def save_checkpoint(self, state: dict) -> None:
         """Write the state of a run (:meth:`~sb3_sigma.learning.trainer.Trainer.state_dict`)
-        durably: a temporary file, fsync, then a rename."""
+        durably: a temporary file, fsync, then a rename, with Ctrl-C and SIGTERM delivered after
+        it."""
         import torch as th  # the checkpoint is torch's format; naming the files needs no torch
 
         partial = self.checkpoint.with_name(self.checkpoint.name + ".partial")
-        with open(partial, "wb") as handle:
-            th.save(state, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(partial, self.checkpoint)
+        with signals_held():
+            with open(partial, "wb") as handle:
+                th.save(state, handle)
+                handle.flush()
+                os.fsync(handle.fileno())
+            os.replace(partial, self.checkpoint)
 
     # --- reading ------------------------------------------------------------------------------
     def read_config(self) -> RunConfig:
