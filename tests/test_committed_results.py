@@ -43,6 +43,22 @@ def test_committed_results_stay_small():
     assert not [path for path in files if "tfevents" in path.name]
 
 
+def test_committed_results_name_no_path_of_the_machine_that_ran_them():
+    """Exports cut paths (the problem file to ``problems/NAME.dpomdp``, folders to their names),
+    and a tune's study names its trials folder from the tune folder."""
+    import sqlite3
+
+    for path in RESULTS.rglob("*.json"):
+        record = json.loads(path.read_text())
+        for entry in [record, *record.get("runs", {}).values()]:
+            paths = [v for v in entry.values() if isinstance(v, str) and v.startswith("/")]
+            assert not paths, (path, paths)
+    for study in RESULTS.glob("tunes/*/study.db"):
+        with sqlite3.connect(study) as db:
+            rows = db.execute("select value_json from trial_user_attributes where key = 'config'")
+            assert {json.loads(value)["log_dir"] for (value,) in rows} == {"trials"}, study
+
+
 @pytest.mark.slow
 def test_the_empty_history_arms_table_regenerates_exactly():
     """``python experiments/empty_history_arms.py > experiments/results/empty-history/arms.md``:

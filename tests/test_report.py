@@ -412,6 +412,10 @@ def test_export_then_regenerate_gives_the_same_tables(known_sweep, tmp_path, cap
     assert "b-s4/results.json" not in files  # the failed run has no results
     manifest = json.loads((export / "sweep.json").read_text())
     assert "arguments" not in manifest["runs"]["a-s0"]
+    # no path of the machine that ran it: the names of the experiment file and the sweep folder
+    assert (manifest["config_file"], manifest["exported_from"]) == ("known.toml", "sweep")
+    assert json.loads((export / "a-s0" / "config.json").read_text())["log_dir"] == "sweep"
+    assert not [f for f in files if str(tmp_path) in (export / f).read_text(errors="replace")]
     assert manifest["runs"]["b-s4"]["status"] == "failed"
     curves = read_curves(export / "a-s1")
     for tag, (steps, values) in read_curves(out / "a-s1").items():
@@ -427,6 +431,17 @@ def test_export_then_regenerate_gives_the_same_tables(known_sweep, tmp_path, cap
     for f, data in before.items():  # an export of an export holds the same files
         if f != "sweep.json":
             assert (tmp_path / "second" / f).read_bytes() == data
+    second = json.loads((tmp_path / "second" / "sweep.json").read_text())
+    assert second["exported_from"] == "sweep"  # the sweep it came from, not the first export
+
+
+def test_an_export_names_a_problem_file_where_experiment_files_name_it():
+    from sb3_sigma.experiments.report.export import shareable
+
+    record = {"problem": "/home/me/madp/problems/2generals.dpomdp", "log_dir": "/scratch/s1",
+              "seed": 3}  # fmt: skip
+    assert shareable(record) == {"problem": "problems/2generals.dpomdp", "log_dir": "s1", "seed": 3}
+    assert shareable({"problem": "dectiger"}) == {"problem": "dectiger"}
 
 
 def test_a_resumed_runs_curves_keep_what_it_logged_after_resuming_quietly(tmp_path, caplog):

@@ -285,6 +285,7 @@ def test_an_enqueued_preset_is_the_first_trial_once_per_study(tmp_path):
     assert (config["learning_rate"], config["batch_size"], config["hidden_sizes"]) == (
         0.004, 16, [16, 16, 16])  # fmt: skip
     assert config["epsilon"] == DEFAULTS.epsilon and config["tau"] == DEFAULTS.tau
+    assert config["log_dir"] == "trials"  # from the tune folder: the study names no local path
     assert "| 0 | complete |" in (report := (out / "report.md").read_text())
     assert "| preset start (enqueued): learning_rate=0.004, " in report
     again = run_tune(*TINY, "--trials", "2", "--enqueue", preset, "--out", out, cwd=tmp_path)

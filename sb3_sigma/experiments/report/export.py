@@ -8,6 +8,7 @@ import json
 import shutil
 from pathlib import Path
 
+from ...core.problems import BUILT_IN, PROBLEMS_DIR
 from ...errors import ReportError
 from ...learning.runs import RunFolder
 from ..sweep import CURVE_FILE, MANIFEST
@@ -25,9 +26,11 @@ def export_results(sweep_dir: str | Path, export_dir: str | Path) -> list[Path]:
     ``export_dir`` gets the manifest (without each run's :data:`UNEXPORTED_RUN_KEYS`, with
     ``exported_from``), the sweep's copy of the experiment file and per run folder its
     ``results.json``, ``config.json`` and evaluation curve as :data:`CURVE_FILE`: no models,
-    checkpoints or TensorBoard events. Files of a run that the sweep no longer has are removed,
-    but a finished run is never lost (:func:`dropped_runs`), and exporting the same runs again
-    writes the same bytes (the manifest's runs in the file's order of configurations, then by
+    checkpoints or TensorBoard events. Paths of the machine that ran the sweep are cut
+    (:func:`shareable`): to the experiment file's name, the sweep folder's name and
+    ``problems/NAME.dpomdp`` for a problem file. Files of a run that the sweep no longer has are
+    removed, but a finished run is never lost (:func:`dropped_runs`), and exporting the same runs
+    again writes the same bytes (the manifest's runs in the file's order of configurations, then by
     seed, however the sweep folder came by them). ``sb3-sigma report export_dir`` regenerates
     the sweep's tables from it alone.
 
@@ -50,7 +53,9 @@ def export_results(sweep_dir: str | Path, export_dir: str | Path) -> list[Path]:
             f"continue the sweep with --from-export {out} first, or give another --export folder"
         )
     out.mkdir(parents=True, exist_ok=True)
-    manifest = dict(sweep.manifest, exported_from=str(sweep.path))
+    # an earlier export keeps the name of the sweep it came from
+    origin = sweep.manifest.get("exported_from", str(sweep.path))
+    manifest = shareable(dict(sweep.manifest, exported_from=origin))
     rank = {entry["name"]: i for i, entry in enumerate(sweep.manifest.get("configurations", []))}
 
     def place(item: tuple[str, dict]) -> tuple:  # by configuration, then seed: the same bytes
@@ -72,12 +77,16 @@ def export_results(sweep_dir: str | Path, export_dir: str | Path) -> list[Path]:
         target = out / run.run_dir.relative_to(sweep.path)
         folder = RunFolder(run.run_dir)
         for source, name in ((folder.results, "results.json"), (folder.config, "config.json")):
-            if source.is_file():
-                target.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(source, target / name)
-                written.append(target / name)
-            else:
+            if not source.is_file():
                 (target / name).unlink(missing_ok=True)
+                continue
+            target.mkdir(parents=True, exist_ok=True)
+            if name == "config.json":
+                record = shareable(json.loads(source.read_text()))
+                (target / name).write_text(json.dumps(record, indent=2) + "\n")
+            else:
+                shutil.copyfile(source, target / name)
+            written.append(target / name)
         if run.curves:
             target.mkdir(parents=True, exist_ok=True)
             write_curve_csv(target / CURVE_FILE, run.curves)
@@ -85,6 +94,24 @@ def export_results(sweep_dir: str | Path, export_dir: str | Path) -> list[Path]:
         else:
             (target / CURVE_FILE).unlink(missing_ok=True)
     return written
+
+
+#: The entries of a manifest or a run's ``config.json`` that hold paths of the machine.
+LOCAL_PATHS = ("config_file", "exported_from", "log_dir")
+
+
+def shareable(record: dict) -> dict:
+    """``record`` with each of :data:`LOCAL_PATHS` cut to its last part, and a problem file's
+    path to ``problems/NAME.dpomdp`` (:data:`~sb3_sigma.core.problems.PROBLEMS_DIR`, where the
+    experiment files name it; sweeps match a run's problem by the file's name)."""
+    shared = dict(record)
+    for key in LOCAL_PATHS:
+        if isinstance(shared.get(key), str):
+            shared[key] = Path(shared[key]).name
+    problem = shared.get("problem")
+    if isinstance(problem, str) and problem not in BUILT_IN:
+        shared["problem"] = f"{PROBLEMS_DIR}/{Path(problem).name}"
+    return shared
 
 
 def dropped_runs(sweep: Sweep, export_dir: Path) -> list[str]:

@@ -16,7 +16,7 @@ from ...console import signal_handlers
 from ...errors import ConfigError
 from ...learning.config import RunConfig
 from .objective import Evaluation, Score, pool_scores, score_trial
-from .setup import TuneSetup
+from .setup import TRIALS_DIR, TuneSetup
 from .space import effective_settings, sample_params
 from .study import counted_trials, open_study, quiet_optuna
 
@@ -130,7 +130,8 @@ class Objective:
                 trial_config(self.setup, params, trial.number, p)
                 for p in range(len(self.setup.problems))
             ]
-            trial.set_user_attr("config", configs[0].to_dict())
+            # a study is shared with its tune folder: it names the trials folder from there
+            trial.set_user_attr("config", {**configs[0].to_dict(), "log_dir": TRIALS_DIR})
             self.interrupts.check()
             return self._train(trial, configs)
         except KeyboardInterrupt:
