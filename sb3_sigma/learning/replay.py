@@ -253,10 +253,15 @@ class ContextColumn:
         compressed sparse rows: ``(pick, pointers, columns, values)``, where ``pick[j]`` is the
         distinct row of ``slots[j]`` and distinct row u holds ``values[pointers[u]:pointers[u +
         1]]`` in the ascending ``columns`` of the same range (zeros left out)."""
-        return _csr(
-            self.slot_entry[slots], self.slot_record[slots], self.slot_row[slots],
-            self.record_start, self.record_length, self.arena_columns, self.arena_values,
-            self.pool, width,
+        return _csr(self.arrays(), np.asarray(slots, dtype=np.int64), width, 0)
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """What the compiled readers (:meth:`csr`, :meth:`EpisodeMemory.row_inputs`) read of the
+        column: each slot's entry, arena record and pool row, the records' starts and lengths,
+        the arena's columns and values, and the pool."""
+        return (
+            self.slot_entry, self.slot_record, self.slot_row, self.record_start,
+            self.record_length, self.arena_columns, self.arena_values, self.pool,
         )  # fmt: skip
 
     def _sparse_entries(
@@ -443,20 +448,17 @@ class EpisodeMemory:
         :param layout: the input layout of (agent, t).
         :param slots: ``[K, B]``, one row of slots per seed.
         """
-        ring = self.ring_slots(slots)
-        histories = _flat(self.histories)[ring, layout.agent, layout.t].reshape(slots.shape)
-        arrays = [histories, *_history_csr(layout.history_table)]
+        parts = []
         for columns, part, size in (
             (self.sigmas, layout.sigma_columns, layout.sigma_size),
             (self.rules, layout.rule_columns, layout.rule_size),
         ):
-            if size:
-                pick, pointers, index, values = columns[layout.t].csr(ring, size)
-                arrays += [pick.reshape(slots.shape), pointers, index + part.start, values]
-            else:
-                arrays += [np.full(slots.shape, -1, np.int64), np.zeros(1, np.int64),
-                           np.zeros(0, np.int64), np.zeros(0, np.float32)]  # fmt: skip
-        return tuple(arrays)
+            column = columns[layout.t] if size else _NO_COLUMN
+            parts.append((column.arrays(), size, part.start if size else 0))
+        return _row_inputs(
+            np.asarray(slots, dtype=np.int64), self.capacity, _flat(self.histories), layout.agent,
+            layout.t, _history_csr(layout.history_table), *parts,
+        )  # fmt: skip
 
     def sparse_inputs(
         self, layout: InputLayout, slots: np.ndarray, max_fraction: float = 1.0
@@ -758,10 +760,18 @@ def _whole(
 
 
 @njit(cache=True)
-def _csr(entries, records, pool_rows, starts, lengths, arena_columns, arena_values, pool, width):
-    """:meth:`ContextColumn.csr` of the rows with ``entries`` (their arena ``records``, or their
-    ``pool_rows`` when stored dense)."""
-    n = entries.shape[0]
+def _csr(column, slots, width, offset):
+    """:meth:`ContextColumn.csr` of ``slots`` (the column's :meth:`~ContextColumn.arrays`), the
+    columns moved by ``offset``."""
+    slot_entry, slot_record, slot_row, starts, lengths, arena_columns, arena_values, pool = column
+    n = slots.shape[0]
+    entries = np.empty(n, dtype=np.int64)
+    records = np.empty(n, dtype=np.int64)
+    pool_rows = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        entries[i] = slot_entry[slots[i]]
+        records[i] = slot_record[slots[i]]
+        pool_rows[i] = slot_row[slots[i]]
     order = np.argsort(entries, kind="mergesort")  # stable: a row's first slot comes first
     pick = np.empty(n, dtype=np.int64)
     first = np.empty(n, dtype=np.int64)
@@ -790,15 +800,38 @@ def _csr(entries, records, pool_rows, starts, lengths, arena_columns, arena_valu
         if r >= 0:
             for e in range(starts[r], starts[r] + lengths[r]):
                 if arena_columns[e] < width:
-                    columns[at], values[at] = arena_columns[e], arena_values[e]
+                    columns[at], values[at] = arena_columns[e] + offset, arena_values[e]
                     at += 1
         else:
             row = pool[pool_rows[first[d]]]
             for c in range(width):
                 if row[c] != 0.0:
-                    columns[at], values[at] = c, row[c]
+                    columns[at], values[at] = c + offset, row[c]
                     at += 1
     return pick, pointers, columns, values
+
+
+@njit(cache=True)
+def _row_inputs(slots, capacity, histories, agent, t, table, sigma, rules):
+    """:meth:`EpisodeMemory.row_inputs` of ``slots`` ``[K, B]``: ``table`` the history table's
+    CSR, ``sigma`` and ``rules`` each ``(column arrays, width, first input column)`` (width 0:
+    no such part)."""
+    K, B = slots.shape
+    ring = np.empty(K * B, dtype=np.int64)
+    at = np.empty((K, B), dtype=np.int64)
+    for k in range(K):
+        for b in range(B):
+            ring[k * B + b] = k * capacity + slots[k, b]
+            at[k, b] = histories[k * capacity + slots[k, b], agent, t]
+    parts = []
+    for column, width, start in (sigma, rules):
+        if width:
+            pick, pointers, columns, values = _csr(column, ring, width, start)
+            parts.append((pick.reshape(K, B), pointers, columns, values))
+        else:
+            parts.append((np.full((K, B), -1, np.int64), np.zeros(1, np.int64),
+                          np.zeros(0, np.int64), np.zeros(0, np.float32)))  # fmt: skip
+    return (at, *table, *parts[0], *parts[1])
 
 
 def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
@@ -839,6 +872,8 @@ def _history_csr(table: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return kept[1:]
 
 
+#: The column :meth:`EpisodeMemory.row_inputs` passes for a part the layout has not.
+_NO_COLUMN = ContextColumn(0, 0)
 #: :func:`_history_csr` of each table, by its id (with the table, so an id reused is seen).
 _HISTORY_CSR: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
 
