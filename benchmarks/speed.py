@@ -159,9 +159,10 @@ def measure_seeds(
     trainer_module.plan_episode = timed(trainer_module.plan_episode, clock, "planning")
     Trainer._simulate = timed(Trainer._simulate, clock, "simulation")
     EpisodeMemory.add = timed(EpisodeMemory.add, clock, "memory")
-    # the numba engine builds its minibatches with EpisodeMemory's inputs itself
+    # the numba engine builds its minibatches with EpisodeMemory's row_inputs itself
     EpisodeMemory.sparse_inputs = timed(EpisodeMemory.sparse_inputs, clock, "inputs")
     EpisodeMemory.inputs = timed(EpisodeMemory.inputs, clock, "inputs")
+    EpisodeMemory.row_inputs = timed(EpisodeMemory.row_inputs, clock, "inputs")
     buffer = LearnerReplayBuffer
     buffer.sample = timed(buffer.sample, clock, "minibatches")
     buffer.sample_sparse = timed(buffer.sample_sparse, clock, "minibatches")
