@@ -300,9 +300,12 @@ def test_train_refuses_a_run_too_large_for_memory_at_once(tmp_path):
 
 
 @pytest.mark.slow
-def test_divergence_stops_the_run_and_keeps_what_was_written(tmp_path):
+@pytest.mark.parametrize("engine", ["torch", "numba"])
+def test_divergence_stops_the_run_and_keeps_what_was_written(tmp_path, engine):
+    """Both engines report a loss past float32's range as diverged (the numba engine sums in
+    float64, where the same loss is finite)."""
     flags = [*TINY, "--iterations", "600", "--checkpoint-interval", "100", "--learning-rate",
-             "1e30", "--net", "small", "--name", "boom"]  # fmt: skip
+             "1e30", "--net", "small", "--name", "boom", "--engine", engine]  # fmt: skip
     result = run("train.py", *flags, cwd=tmp_path, check=False)
     assert_one_line_error(
         result, "training diverged at iteration", "agent", "t=", "--learning-rate"

@@ -444,6 +444,8 @@ class NextStepDQN(DQN):
         self._synced = None  # the online network moved: it is no longer the target's copy
         self._n_updates += gradient_steps
         per_seed = losses.mean(axis=0) if gradient_steps else np.full(n_seeds, np.nan)
+        with np.errstate(over="ignore"):  # a float32, as torch's loss: past its range it is inf
+            per_seed = per_seed.astype(np.float32)
         self._record_losses(per_seed, learning)
 
     def _successor_values(self, slots: np.ndarray) -> np.ndarray:
