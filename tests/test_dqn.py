@@ -14,9 +14,10 @@ from sb3_sigma.learning.trainer import Trainer
 
 @pytest.fixture(scope="module")
 def trainer(tmp_path_factory):
-    config = RunConfig(
+    config = RunConfig(  # these tests look inside the torch engine's step
         horizon=3, learner="sigma-delta", exploration="sequenced", iterations=10,
         buffer_size=200, learning_starts=60, batch_size=8, progress=False, seed=3,
+        engine="torch",
     )  # fmt: skip
     trainer = Trainer(config, tmp_path_factory.mktemp("run"))
     for _ in range(50):

@@ -73,10 +73,13 @@ def test_idqn_h2_networks_are_the_parameter_count_times_bytes(tiger):
 
 
 def test_idqn_h2_replay_memory_and_minibatch(tiger):
-    config = idqn(horizon=2, buffer_size=500, batch_size=50)
+    config = idqn(horizon=2, buffer_size=500, batch_size=50, engine="torch")
     parts = run_footprint(tiger, config).parts
     # int64 histories and actions, float32 rewards, each [500, 2 agents, 2 steps]; no context.
     assert parts["replay memory"] == 2 * 8 * 500 * 2 * 2 + 4 * 500 * 2 * 2 + 8 * 500  # + stamps
+    # the numba engine keeps a float32 value and an int64 stamp per slot of each t = 0 learner
+    numba = run_footprint(tiger, idqn(horizon=2, buffer_size=500, batch_size=50, engine="numba"))
+    assert numba.parts["replay memory"] == parts["replay memory"] + (4 + 8) * 500 * 2
     # Largest learner step: t = 0 input 1, next input 5 (and its gather temporary): 1 + 2 * 5.
     assert parts["minibatches"] == 4 * 50 * (1 + 2 * 5)
     assert parts["sigma"] == 0  # i-DQN tracks no sigma while planning

@@ -91,10 +91,10 @@ def test_optimizers_that_cannot_share_a_step_take_their_own(change):
 
 
 def _adam_trainer(tmp_path, name: str) -> Trainer:
-    config = RunConfig(
+    config = RunConfig(  # the joint step is the torch engine's (numba steps each Adam itself)
         horizon=3, learner="sigma-delta", exploration="sequenced", iterations=60,
         buffer_size=50, learning_starts=10, batch_size=8, optimizer="adam", double_dqn=True,
-        learning_rate_final=1e-4, progress=False, seed=5,
+        learning_rate_final=1e-4, progress=False, seed=5, engine="torch",
     )  # fmt: skip
     return Trainer(config, tmp_path / name, seeds=[5, 6])
 

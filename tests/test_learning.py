@@ -45,7 +45,9 @@ def test_sigma_delta_dqn_reaches_the_exact_optimum(tmp_path):
 @pytest.mark.parametrize(
     ("preset", "seed"),
     [
-        (RETIRED_DIR / "fast-oh.toml", 9),  # its inputs are narrow, its first layers dense
+        # its inputs are narrow, its first layers dense; of seeds 0-11, 0, 6 and 7 end optimal
+        # with either engine (torch also 2, 3, 9; numba 8, 10)
+        (RETIRED_DIR / "fast-oh.toml", 0),
         (RETIRED_DIR / "fast-oh-expected-5k.toml", 0),  # the quick start's until 2026-12-22
         # (0-7 but 1 and 6)
         ("quick", 0),  # the README's quick start (seeds 0-7 but 5 end optimal)
