@@ -239,7 +239,7 @@ class RunConfig:
     engine: str = _setting(
         "auto", "what computes the gradient steps: torch (autograd and torch's optimizers), "
         "numba (a compiled step for every seed at once, in place on the same tensors; CPU "
-        "only; the same numbers to float rounding, 1.6 to 2.5 times as fast) or auto (numba on "
+        "only; the same numbers to float rounding, 1.2 to 2.7 times as fast) or auto (numba on "
         "the CPU where numba is installed, else torch)", "str", choices=ENGINE_CHOICES,
     )  # fmt: skip
     device: str = _setting("cpu", "torch device of the networks: cpu, or cuda (cuda:N) where "
