@@ -416,7 +416,9 @@ def test_bad_sweep_arguments_give_one_line(tmp_path, capsys, args, fragment):
 def test_interrupted_sweep_resumes_without_repeating_work(tmp_path):
     configurations = (
         '[[configuration]]\nname = "short"\n\n'
-        '[[configuration]]\nname = "long"\niterations = 800\ncheckpoint-interval = 100\n'
+        # long enough (seconds after its first checkpoint, with either engine) that the SIGKILL
+        # lands before it ends
+        '[[configuration]]\nname = "long"\niterations = 4000\ncheckpoint-interval = 100\n'
     )
     experiment = write_experiment(tmp_path, configurations, seeds=2)
     out = tmp_path / "out"
@@ -457,7 +459,7 @@ def test_interrupted_sweep_resumes_without_repeating_work(tmp_path):
     assert any(record["runs"][name].get("resumed") for name in interrupted)
     for name in after:
         results = json.loads((out / name / "results.json").read_text())
-        assert results["iterations"] == (800 if name.startswith("long") else 200)
+        assert results["iterations"] == (4000 if name.startswith("long") else 200)
         assert results["thesis_budget"] is False
         run_record = json.loads((out / name / "sweep_run.json").read_text())
         assert run_record["thesis_budget"] is False and run_record["budget"] == "quick"
