@@ -461,7 +461,8 @@ def test_jobs_workers_share_the_study_and_sigint_stops_a_background_tune(tmp_pat
     gives the workers 5 s in all to stop on their own before it passes SIGINT on, time in which tiny
     trials finish and the next ones start: so the study is given trials enough to still run."""
     out = tmp_path / "tune"
-    flags = [*TINY, "--trials", "12", "--jobs", "2", "--out", out]
+    # the torch engine: a first numba compile (a fresh clone) can outlast the test's grace
+    flags = [*TINY, "--set", "engine=torch", "--trials", "12", "--jobs", "2", "--out", out]
 
     def training(seen: list[str]) -> set[str]:
         return {line.split(":")[0] for line in seen if "iteration 100/300" in line}
