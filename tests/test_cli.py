@@ -285,20 +285,15 @@ def test_ctrl_c_inside_a_model_write_lands_after_the_whole_file_is_in_place(tmp_
     assert saved == ["agent0_t0.zip"]  # the first write finished; the second never started
     assert th.load(run.model(0, 0), weights_only=True)["k"] == 3
 
+    from sb3_sigma.console import signal_handlers
+
     held = []
-    with signal_handlers_recording(held), signals_held([signal.SIGTERM]):
+    recording = {signal.SIGTERM: lambda signum, frame: held.append(signum)}
+    with signal_handlers(recording), signals_held([signal.SIGTERM]):
         os.kill(os.getpid(), signal.SIGTERM)
         os.kill(os.getpid(), signal.SIGTERM)
         assert held == []  # not delivered inside the block
     assert held == [signal.SIGTERM]  # delivered once after it, to the handler installed before
-
-
-def signal_handlers_recording(received: list):
-    import signal
-
-    from sb3_sigma.console import signal_handlers
-
-    return signal_handlers({signal.SIGTERM: lambda signum, frame: received.append(signum)})
 
 
 def test_lenient_flag_loads_madp_example():

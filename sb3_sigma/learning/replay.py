@@ -822,7 +822,7 @@ def _row_inputs(slots, capacity, histories, agent, t, table, sigma, rules):
     for k in range(K):
         for b in range(B):
             ring[k * B + b] = k * capacity + slots[k, b]
-            at[k, b] = histories[k * capacity + slots[k, b], agent, t]
+            at[k, b] = histories[ring[k * B + b], agent, t]
     parts = []
     for column, width, start in (sigma, rules):
         if width:
