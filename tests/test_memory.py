@@ -181,3 +181,38 @@ def test_a_checkpoint_with_each_sparse_row_as_its_own_arrays_still_loads():
     np.testing.assert_array_equal(loaded.gather(np.arange(4)), np.stack(rows))
     loaded.put(0, rows[1])  # and goes on storing
     np.testing.assert_array_equal(loaded.gather(np.array([0, 1])), np.stack([rows[1], rows[1]]))
+
+
+def test_put_rows_is_put_one_row_after_the_other():
+    rng = np.random.default_rng(3)
+    rows = np.stack(sparse_rows(rng, 12, 40))
+    rows[[2, 7]] = rows[0]  # repeats within one call
+    rows[5] = rng.random(40).astype(np.float32)  # a dense row
+    one, many = ContextColumn(capacity=6, size=40), ContextColumn(capacity=6, size=40)
+    for start in (0, 6):
+        for slot in range(6):
+            one.put(slot, rows[start + slot])
+        many.put_rows(np.arange(6), rows[start : start + 6])
+    assert one.refcount == many.refcount and one.digest_of == many.digest_of
+    for name in ("slot_entry", "slot_record", "slot_row"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(many, name))
+
+
+def test_csr_orders_distinct_rows_by_entry_and_leaves_its_scratch_clean():
+    rng = np.random.default_rng(4)
+    rows = np.stack(sparse_rows(rng, 5, 30))
+    rows[1] = rng.random(30).astype(np.float32)  # dense rows sit in the pool, sparse in the arena
+    rows[3] = rng.random(30).astype(np.float32)
+    column = ContextColumn(capacity=6, size=30)
+    for slot, row in enumerate(rows):
+        column.put(slot, row)
+    slots = np.array([4, 1, 4, 0, 3, 1, 2])
+    pick, pointers, columns, values = column.csr(slots, 30)
+    entries = column.slot_entry[slots]
+    distinct = np.unique(entries)
+    np.testing.assert_array_equal(pick, np.searchsorted(distinct, entries))
+    for j, s in enumerate(slots):
+        part = slice(pointers[pick[j]], pointers[pick[j] + 1])
+        np.testing.assert_array_equal(columns[part], np.flatnonzero(rows[s]))
+        np.testing.assert_array_equal(values[part], rows[s][np.flatnonzero(rows[s])])
+    assert (column.arrays()[-1] == -1).all()

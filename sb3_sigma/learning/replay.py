@@ -115,6 +115,7 @@ class ContextColumn:
         self.by_digest: dict[bytes, int] = {}
         self.digest_of: dict[int, bytes] = {}
         self.next_id = 0
+        self._marks = np.zeros(0, dtype=np.int64)
 
     def _empty_arena(self) -> None:
         """No sparse rows: record r holds ``arena_columns`` and ``arena_values`` from
@@ -129,17 +130,28 @@ class ContextColumn:
 
     def put(self, slot: int, row: np.ndarray) -> None:
         """Store ``row`` in ``slot``, replacing (and releasing) what the slot held."""
-        row = np.ascontiguousarray(row, dtype=np.float32)
-        digest = hashlib.blake2b(row.view(np.uint8), digest_size=16).digest()
-        entry = self.by_digest.get(digest)
-        if entry is None:
-            entry = self._new_entry(row)
-            self.by_digest[digest], self.digest_of[entry] = entry, digest
-        self.refcount[entry] += 1  # before releasing the old row, which may be this one
-        self.release(slot)
-        self.slot_entry[slot] = entry
-        self.slot_row[slot] = self.dense_row.get(entry, -1)
-        self.slot_record[slot] = self.sparse_record.get(entry, -1)
+        self.put_rows(np.array([slot]), np.asarray(row)[None])
+
+    def put_rows(self, slots: np.ndarray, rows: np.ndarray) -> None:
+        """Store ``rows[j]`` in ``slots[j]`` (distinct slots) for each j in turn, as :meth:`put`
+        one after the other would: the same entries, in the same order."""
+        rows = np.ascontiguousarray(rows, dtype=np.float32)
+        slots = np.asarray(slots, dtype=np.int64)
+        digests = [hashlib.blake2b(row, digest_size=16).digest() for row in rows.view(np.uint8)]
+        entries = []
+        by_digest, refcount = self.by_digest, self.refcount
+        for old, digest, row in zip(self.slot_entry[slots].tolist(), digests, rows, strict=True):
+            entry = by_digest.get(digest)
+            if entry is None:
+                entry = self._new_entry(row)
+                by_digest[digest], self.digest_of[entry] = entry, digest
+            refcount[entry] += 1  # before releasing the old row, which may be this one
+            if old >= 0:
+                self._drop(old)
+            entries.append(entry)
+        self.slot_entry[slots] = entries
+        self.slot_row[slots] = [self.dense_row.get(entry, -1) for entry in entries]
+        self.slot_record[slots] = [self.sparse_record.get(entry, -1) for entry in entries]
 
     def _new_entry(self, row: np.ndarray) -> int:
         entry, self.next_id = self.next_id, self.next_id + 1
@@ -201,6 +213,10 @@ class ContextColumn:
         if entry < 0:
             return
         self.slot_entry[slot] = self.slot_row[slot] = self.slot_record[slot] = -1
+        self._drop(entry)
+
+    def _drop(self, entry: int) -> None:
+        """One slot fewer holds ``entry``; the last one gone frees its row."""
         self.refcount[entry] -= 1
         if self.refcount[entry] == 0:
             del self.refcount[entry], self.by_digest[self.digest_of.pop(entry)]
@@ -258,10 +274,15 @@ class ContextColumn:
     def arrays(self) -> tuple[np.ndarray, ...]:
         """What the compiled readers (:meth:`csr`, :meth:`EpisodeMemory.row_inputs`) read of the
         column: each slot's entry, arena record and pool row, the records' starts and lengths,
-        the arena's columns and values, and the pool."""
+        the arena's columns and values, the pool, and a scratch array of ``-1`` with a place
+        for each record, each pool row and a slot never written (which the readers leave as
+        they found it)."""
+        size = len(self.record_start) + len(self.pool) + 1
+        if len(self._marks) != size:
+            self._marks = np.full(size, -1, dtype=np.int64)
         return (
             self.slot_entry, self.slot_record, self.slot_row, self.record_start,
-            self.record_length, self.arena_columns, self.arena_values, self.pool,
+            self.record_length, self.arena_columns, self.arena_values, self.pool, self._marks,
         )  # fmt: skip
 
     def _sparse_entries(
@@ -394,9 +415,9 @@ class EpisodeMemory:
         self.rewards[:, slot] = rewards
         for columns, rows in ((self.sigmas, sigmas), (self.rules, rules)):
             if columns is not None:
+                ring = np.arange(self.n_seeds) * self.capacity + slot
                 for column, step_rows in zip(columns, rows, strict=True):
-                    for k in range(self.n_seeds):
-                        column.put(k * self.capacity + slot, step_rows[k])
+                    column.put_rows(ring, step_rows)
         self.stamps[slot], self.writes = self.writes, self.writes + 1
         self.pos = (slot + 1) % self.capacity
         np.minimum(self.sizes + 1, self.capacity, out=self.sizes)
@@ -763,47 +784,66 @@ def _whole(
 def _csr(column, slots, width, offset):
     """:meth:`ContextColumn.csr` of ``slots`` (the column's :meth:`~ContextColumn.arrays`), the
     columns moved by ``offset``."""
-    slot_entry, slot_record, slot_row, starts, lengths, arena_columns, arena_values, pool = column
-    n = slots.shape[0]
-    entries = np.empty(n, dtype=np.int64)
-    records = np.empty(n, dtype=np.int64)
-    pool_rows = np.empty(n, dtype=np.int64)
-    for i in range(n):
-        entries[i] = slot_entry[slots[i]]
-        records[i] = slot_record[slots[i]]
-        pool_rows[i] = slot_row[slots[i]]
-    order = np.argsort(entries, kind="mergesort")  # stable: a row's first slot comes first
-    pick = np.empty(n, dtype=np.int64)
-    first = np.empty(n, dtype=np.int64)
+    slot_entry, slot_record, slot_row, starts, lengths, arena_columns, arena_values, pool, marks = (
+        column
+    )
+    # A live entry owns one arena record or one pool row: its mark, so that the distinct rows
+    # are found in one pass; they are then ordered by entry, as the other readers order them.
+    n, n_records, never = slots.shape[0], starts.shape[0], marks.shape[0] - 1
+    local = np.empty(n, dtype=np.int64)
+    seen_keys = np.empty(n, dtype=np.int64)
+    seen_entries = np.empty(n, dtype=np.int64)
+    seen_first = np.empty(n, dtype=np.int64)
     n_distinct = 0
     for i in range(n):
-        j = order[i]
-        if i == 0 or entries[j] != entries[order[i - 1]]:
-            first[n_distinct] = j
+        s = slots[i]
+        if slot_entry[s] < 0:
+            key = never
+        elif slot_record[s] >= 0:
+            key = slot_record[s]
+        else:
+            key = n_records + slot_row[s]
+        if marks[key] < 0:
+            marks[key] = n_distinct
+            seen_keys[n_distinct], seen_entries[n_distinct] = key, slot_entry[s]
+            seen_first[n_distinct] = s
             n_distinct += 1
-        pick[j] = n_distinct - 1
+        local[i] = marks[key]
+    for d in range(n_distinct):
+        marks[seen_keys[d]] = -1
+    order = np.argsort(seen_entries[:n_distinct])  # entries are distinct: any sort will do
+    rank = np.empty(n_distinct, dtype=np.int64)
+    records = np.empty(n_distinct, dtype=np.int64)
+    pool_rows = np.empty(n_distinct, dtype=np.int64)
+    for u in range(n_distinct):
+        rank[order[u]] = u
+        records[u] = slot_record[seen_first[order[u]]]
+        pool_rows[u] = slot_row[seen_first[order[u]]]
+    pick = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        pick[i] = rank[local[i]]
     pointers = np.zeros(n_distinct + 1, dtype=np.int64)
     for d in range(n_distinct):
-        count, r = 0, records[first[d]]
+        count, r = 0, records[d]
         if r >= 0:
             for e in range(starts[r], starts[r] + lengths[r]):
                 count += arena_columns[e] < width
         else:
-            row = pool[pool_rows[first[d]]]
+            row = pool[pool_rows[d]]
             for c in range(width):
                 count += row[c] != 0.0
         pointers[d + 1] = pointers[d] + count
     columns = np.empty(pointers[n_distinct], dtype=np.int64)
     values = np.empty(pointers[n_distinct], dtype=np.float32)
     for d in range(n_distinct):
-        at, r = pointers[d], records[first[d]]
+        at, r = pointers[d], records[d]
         if r >= 0:
             for e in range(starts[r], starts[r] + lengths[r]):
                 if arena_columns[e] < width:
                     columns[at], values[at] = arena_columns[e] + offset, arena_values[e]
                     at += 1
         else:
-            row = pool[pool_rows[first[d]]]
+            row = pool[pool_rows[d]]
             for c in range(width):
                 if row[c] != 0.0:
                     columns[at], values[at] = c + offset, row[c]
