@@ -3,6 +3,7 @@
     python benchmarks/speed.py            # thesis size: memory 20,000 per learner (about 40 min)
     python benchmarks/speed.py --quick    # memory 500, a few hundred iterations (under 3 min)
     python benchmarks/speed.py --seeds 1,10,50   # K seeds per process, torch and numba engines
+    python benchmarks/speed.py --seeds 1,10,50 --engines numba --write-costs   # the sweep's costs
 
 Every configuration runs in its own process (so its peak resident memory is its own): it trains
 Dec-Tiger with the thesis's settings (small net unless stated, batch 50, learning starts 5,000,
@@ -30,6 +31,8 @@ import argparse
 import copy
 import dataclasses
 import json
+import os
+import platform
 import resource
 import subprocess
 import sys
@@ -136,6 +139,20 @@ SEEDED = [
 SEEDED_MEMORY = [
     {"learner": "sigma-delta", "horizon": 4, "exploration": "sequenced"},
     {"learner": "sigma-delta", "horizon": 4, "exploration": "sequenced", "statistic": "oh"},
+]
+#: The configurations of the thesis tables (chapters 6 to 9), whose costs ``--write-costs``
+#: measures for ``sb3-sigma sweep --hours-per-process``.
+TABLES = [
+    {"learner": learner, "horizon": 3, "exploration": exploration, "net": net}
+    for learner, exploration in (
+        ("idqn", "individual-actions"),
+        ("sigma", "individual-actions"),
+        ("sigma", "individual-rules"),
+        ("idqn", "joint-rules"),
+        ("sigma", "joint-rules"),
+        ("sigma-delta", "sequenced"),
+    )  # fmt: skip
+    for net in ("small", "large")
 ]
 SHARES = ("planning", "simulation", "memory", "minibatches", "gradient steps", "evaluation")
 
@@ -288,8 +305,11 @@ def print_seed_report(rows: list[dict], args: argparse.Namespace) -> None:
 
 
 def run_seeded(args: argparse.Namespace) -> list[dict]:
-    jobs = [(settings, k) for settings, _ in SEEDED for k in args.seeds]
-    jobs += [(settings, 10) for settings in SEEDED_MEMORY]
+    if args.write_costs:
+        jobs = [(settings, k) for settings in TABLES for k in args.seeds]
+    else:
+        jobs = [(settings, k) for settings, _ in SEEDED for k in args.seeds]
+        jobs += [(settings, 10) for settings in SEEDED_MEMORY]
     if args.only_seeded:
         jobs = [(settings, k) for settings, k in jobs if settings.get("horizon") == 3]
     rows = []
@@ -377,6 +397,25 @@ def print_report(rows: list[dict], args: argparse.Namespace) -> None:
               f"peak {row['peak_rss_mb'] / 1024:.2f} GB (target <= 8)")  # fmt: skip
 
 
+def machine_words() -> str:
+    """The CPU's model name and the number of cores, from ``/proc/cpuinfo`` where it exists."""
+    model = platform.processor() or platform.machine()
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file():
+        names = [line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines()
+                 if line.startswith("model name")]  # fmt: skip
+        model = names[0] if names else model
+    return f"{model}, {os.cpu_count()} cores, one torch thread per process"
+
+
+def write_costs(rows: list[dict], machine: str) -> None:
+    """The measured costs of ``rows`` into the package's costs file."""
+    from sb3_sigma.experiments.sweep.costs import COSTS_FILE, costs_text
+
+    COSTS_FILE.write_text(costs_text(rows, time.strftime("%Y-%m-%d"), machine))
+    print(f"\nwrote {COSTS_FILE.relative_to(ROOT)}")
+
+
 def _with_defaults(match: dict):
     defaults = {"net": "small", "statistic": "aoh"}
     for key, value in match.items():
@@ -399,6 +438,15 @@ def main() -> int:
     parser.add_argument(
         "--only-seeded", action="store_true", help="with --seeds: skip the h=4 memory rows"
     )
+    parser.add_argument(
+        "--write-costs", action="store_true", help="with --seeds: time the configurations of "
+        "the thesis tables and write their costs for sb3-sigma sweep --hours-per-process "
+        "(sb3_sigma/experiments/sweep/costs.toml)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--machine", default=None, help="with --write-costs: the machine in words (default: "
+        "the CPU's model name and core count)",
+    )  # fmt: skip
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--child-seeds", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -418,6 +466,8 @@ def main() -> int:
         print_seed_report(rows, args)
         if args.json_out:
             Path(args.json_out).write_text(json.dumps(rows, indent=2) + "\n")
+        if args.write_costs:
+            write_costs(rows, args.machine or machine_words())
         return 0
     if args.child is not None:
         settings = json.loads(args.child)

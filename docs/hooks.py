@@ -9,6 +9,8 @@ A page asks for a generated part with an HTML comment on a line of its own:
   row and every column, whatever the columns are;
 - ``<!-- generated: results-figures -->``: every figure under ``experiments/results/*/report/``;
 - ``<!-- generated: benchmarks -->``: the latest ``benchmarks/results/*.json`` of each kind;
+- ``<!-- generated: sweep-costs -->``: the measured costs ``sb3-sigma sweep --hours-per-process``
+  plans with (``sb3_sigma/experiments/sweep/costs.toml``), and what a thesis row costs by them;
 - ``<!-- generated: changelog -->``: ``CHANGELOG.md``;
 - ``<!-- generated: empty-history-arms -->`` and ``empty-history-starts``: the two tables of
   ``experiments/results/empty-history/arms.md`` (``experiments/empty_history_arms.py``);
@@ -240,6 +242,35 @@ def benchmarks() -> str:
     return "\n".join(parts)
 
 
+def sweep_costs() -> str:
+    """Per configuration of the thesis tables: ms per iteration at each measured K, the hours
+    of one 50-seed row of 10^6 iterations in one process, and the seeds per process that end
+    within 2.5 hours (what ``--hours-per-process 2.5`` plans)."""
+    from sb3_sigma.errors import ConfigError
+    from sb3_sigma.experiments.sweep.costs import KEYS, load_costs
+    from sb3_sigma.learning.config import RunConfig
+
+    costs = load_costs()
+    ks = sorted({k for figures in costs.table.values() for k in figures})
+    header = ["learner", "exploration", "net", *[f"ms / iteration, K = {k}" for k in ks],
+              "50 seeds × 10^6 in one process", "seeds per process within 2.5 h"]  # fmt: skip
+    rows = []
+    for key, figures in sorted(costs.table.items()):
+        config = RunConfig(**dict(zip(KEYS, key, strict=True)))
+        one_process = costs.milliseconds(config, 50) * config.iterations / 3.6e6
+        try:
+            seeds, hours = costs.seeds_within(config, 2.5, 50)
+            fits = f"{seeds} ({hours:.1f} h)"
+        except ConfigError:
+            fits = "none"
+        rows.append([config.learner, config.exploration, config.net,
+                     *[f"{figures[k]:.2f}" if k in figures else "" for k in ks],
+                     f"{one_process:.1f} h", fits])  # fmt: skip
+    where = (f"Measured on {costs.measured} on {costs.machine} (Dec-Tiger h = 3, thesis "
+             "settings).\n")  # fmt: skip
+    return where + "\n" + _table(header, rows) + "\n"
+
+
 # --- the changelog ----------------------------------------------------------------------------
 
 
@@ -259,6 +290,7 @@ GENERATORS = {
     "results-summary": results_summary,
     "results-figures": results_figures,
     "benchmarks": benchmarks,
+    "sweep-costs": sweep_costs,
     "changelog": changelog,
     "empty-history-arms": lambda: empty_history_tables()[0],
     "empty-history-starts": lambda: empty_history_tables()[1],

@@ -78,6 +78,16 @@ def test_the_performance_page_shows_the_benchmark_results(site):
         assert "Data of " in text and kind in text
 
 
+def test_the_performance_page_shows_the_costs_a_sweep_plans_with(site):
+    from sb3_sigma.experiments.sweep.costs import load_costs
+
+    costs = load_costs()
+    text = _text(site / "performance" / "index.html")
+    assert f"Measured on {costs.measured} on {costs.machine}" in text
+    assert "seeds per process within 2.5 h" in text
+    assert text.count("sigma-delta") >= 2 and text.count("individual-actions") >= 4
+
+
 def test_the_api_reference_renders_the_docstrings(site):
     text = _text(site / "reference" / "learning" / "index.html")
     assert "RunConfig" in text and "NextStepDQN" in text

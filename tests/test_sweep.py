@@ -559,6 +559,13 @@ def test_sweep_runs_from_a_non_editable_install(tmp_path):
         cwd=work, env=env, capture_output=True, text=True, check=True,
     )  # fmt: skip
     assert all(line.startswith(str(site)) for line in where.stdout.split())
+    shipped = subprocess.run(  # the measured costs of --hours-per-process ship with it
+        [sys.executable, "-c", "from sb3_sigma.experiments.sweep import costs; "
+         "print(costs.COSTS_FILE); print(len(costs.load_costs().table))"],
+        cwd=work, env=env, capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    path, count = shipped.stdout.split()
+    assert path.startswith(str(site)) and int(count) == 12
     experiment = write_experiment(work, '[[configuration]]\nname = "small"\n', seeds=1)
     result = subprocess.run(
         [sys.executable, "-m", "sb3_sigma.cli", "sweep", str(experiment), "--budget", "quick",

@@ -5,9 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ...console import duration_text, positive_int
+from ...console import duration_text, positive_float, positive_int
 from ...errors import ConfigError
 from ..experiment import load_experiment, parse_assignments
+from .costs import load_costs
 from .executors import ENGINES
 from .export import exported_seeds
 from .manifest import MANIFEST
@@ -27,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="train up to K seeds of a configuration in one process, in lockstep (default: "
         f"{DEFAULT_SEEDS_PER_PROCESS}; forced configurations with Adam always 1); a restart skips "
         "finished seeds and resumes a checkpointed batch as it is")  # fmt: skip
+    add("--hours-per-process", type=positive_float, default=None, metavar="H",
+        help="instead of --seeds-per-process, as many seeds per process as end within H hours "
+        "by the measured costs of the thesis configurations (docs: Sweeps)")  # fmt: skip
     add("--out", default=None, metavar="DIR",
         help="sweep folder (default: sweeps/<experiment>-<budget>)")  # fmt: skip
     add("--from-export", default=None, metavar="EXPORT",
@@ -55,10 +59,16 @@ def main(args: argparse.Namespace) -> int:
 
     def planned(names: list[str] | None, seeds: int | None) -> SweepPlan:
         return plan_sweep(
-            experiment, out, args.budget, seeds, overrides, names, args.seeds_per_process
-        )
+            experiment, out, args.budget, seeds, overrides, names, args.seeds_per_process,
+            args.hours_per_process,
+        )  # fmt: skip
 
     plan = planned(only, args.seeds)
+    if plan.process_hours:
+        costs = load_costs()
+        for name, (seeds, hours) in plan.process_hours.items():
+            print(f"{name}: {seeds} seeds per process, about {hours:.1f} h each (costs measured "
+                  f"{costs.measured} on {costs.machine})")  # fmt: skip
     # --from-export copies every run the export holds, of every configuration (with --only too)
     # and every seed (with fewer --seeds too), so that the next export loses none of them
     everything = None

@@ -53,6 +53,11 @@ class Manifest:
             "overrides": {key: value_text(key, value) for key, value in plan.overrides.items()},
             "engine": engine,
             "seeds_per_process": plan.seeds_per_process,
+            "hours_per_process": plan.hours_per_process,
+            "process_hours": {
+                name: {"seeds": seeds, "hours": round(hours, 3)}
+                for name, (seeds, hours) in plan.process_hours.items()
+            },
             "configurations": _merge_configurations(
                 previous.get("configurations", []),
                 experiment,

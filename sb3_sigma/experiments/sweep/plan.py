@@ -27,6 +27,7 @@ from ...learning.config import (
 )
 from ...learning.runs import RunFolder
 from ..experiment import Experiment, budget_text, budget_words, resolve_settings, run_config
+from .costs import load_costs
 
 #: Seeds of a configuration trained in one process by default: a thesis table row (50 seeds)
 #: in one process, where training costs about as much per iteration as one seed alone.
@@ -82,6 +83,10 @@ class SweepPlan:
     :param batch_arguments: per configuration, the ``train.py`` flags of a batch of its seeds
         but ``--seeds`` (``--name <configuration>``, so that the seeds' run folders are the
         runs' ``<configuration>-s<seed>``).
+    :param hours_per_process: the hours a process may take (``--hours-per-process``), or
+        ``None`` where ``seeds_per_process`` decides.
+    :param process_hours: with ``hours_per_process``, per configuration its seeds per process
+        and the hours such a process is predicted to take (:mod:`.costs`).
     """
 
     experiment: Experiment
@@ -93,6 +98,8 @@ class SweepPlan:
     overrides: dict[str, Any] = field(default_factory=dict)
     seeds_per_process: int = DEFAULT_SEEDS_PER_PROCESS
     batch_arguments: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    hours_per_process: float | None = None
+    process_hours: dict[str, tuple[int, float]] = field(default_factory=dict)
 
     @property
     def budget_words(self) -> str:
@@ -120,7 +127,8 @@ class SweepPlan:
         config = self.configs[spec.name]
         if config.trains_alone:
             return 1
-        return min(self.seeds_per_process, MAX_SEEDS // config.restarts)
+        planned = self.process_hours.get(configuration, (self.seeds_per_process, 0.0))[0]
+        return min(planned, MAX_SEEDS // config.restarts)
 
 
 def plan_sweep(
@@ -131,6 +139,7 @@ def plan_sweep(
     overrides: dict[str, Any] | None = None,
     only: Sequence[str] | None = None,
     seeds_per_process: int | None = None,
+    hours_per_process: float | None = None,
 ) -> SweepPlan:
     """Expand (configuration x seed) into run specs, every one checked as ``train.py`` would.
 
@@ -138,8 +147,18 @@ def plan_sweep(
     :param only: configuration names to keep (default: all).
     :param seeds_per_process: the most seeds of a configuration trained in one process
         (default :data:`DEFAULT_SEEDS_PER_PROCESS`; forced configurations with Adam always one).
-    :raises ConfigError: a bad budget, configuration name or setting.
+    :param hours_per_process: instead, as many seeds per process as the measured costs
+        (:mod:`.costs`) say end within these hours.
+    :raises ConfigError: a bad budget, configuration name or setting; both or neither of the
+        seeds and hours per process fitting.
     """
+    if hours_per_process is not None and seeds_per_process is not None:
+        raise ConfigError(
+            "--hours-per-process and --seeds-per-process both set the seeds per process; give "
+            "one of them"
+        )
+    if hours_per_process is not None and not hours_per_process > 0:
+        raise ConfigError(f"--hours-per-process must be above 0, got {hours_per_process:g}")
     if seeds_per_process is None:
         seeds_per_process = DEFAULT_SEEDS_PER_PROCESS
     if not 1 <= seeds_per_process <= MAX_SEEDS:
@@ -162,7 +181,8 @@ def plan_sweep(
                 f"{', '.join(sorted(known))}"
             )
         configurations = tuple(c for c in configurations if c.name in only)
-    runs, configs, thesis_flags, batch_arguments = [], {}, [], {}
+    runs, configs, thesis_flags, batch_arguments, process_hours = [], {}, [], {}, {}
+    costs = load_costs() if hours_per_process is not None else None
     for configuration in configurations:
         settings = resolve_settings(experiment, configuration, budget, overrides)
         where = f"{experiment.path} configuration {configuration.name} (budget {budget})"
@@ -171,6 +191,14 @@ def plan_sweep(
             settings["checkpoint_interval"] = default_checkpoint_interval(config)
         thesis = budget == "thesis" and is_thesis_budget(config)
         thesis_flags.append(thesis)
+        if costs is not None and not config.trains_alone:
+            most = min(len(seed_list), MAX_SEEDS // config.restarts)
+            try:
+                process_hours[configuration.name] = costs.seeds_within(
+                    config, hours_per_process, most
+                )
+            except ConfigError as error:
+                raise ConfigError(f"configuration {configuration.name}: {error}") from None
         shared = {"log_dir": str(out_dir), "torch_threads": 1, "progress": False}
         batch_arguments[configuration.name] = tuple(
             to_arguments({**settings, **shared, "name": configuration.name})
@@ -196,7 +224,8 @@ def plan_sweep(
             )  # fmt: skip
     return SweepPlan(
         experiment, budget, all(thesis_flags), out_dir, tuple(runs), configs,
-        dict(overrides or {}), seeds_per_process, batch_arguments,
+        dict(overrides or {}), seeds_per_process, batch_arguments, hours_per_process,
+        process_hours,
     )  # fmt: skip
 
 
