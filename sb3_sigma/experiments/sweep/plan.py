@@ -149,8 +149,9 @@ def plan_sweep(
         (default :data:`DEFAULT_SEEDS_PER_PROCESS`; forced configurations with Adam always one).
     :param hours_per_process: instead, as many seeds per process as the measured costs
         (:mod:`.costs`) say end within these hours.
-    :raises ConfigError: a bad budget, configuration name or setting; both or neither of the
-        seeds and hours per process fitting.
+    :raises ConfigError: a bad budget, configuration name or setting; both the seeds and the
+        hours per process given; a configuration with no measured cost, or not one seed of it
+        fitting in the hours.
     """
     if hours_per_process is not None and seeds_per_process is not None:
         raise ConfigError(
