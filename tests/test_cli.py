@@ -270,7 +270,7 @@ def test_ctrl_c_inside_a_model_write_lands_after_the_whole_file_is_in_place(tmp_
 
     import torch as th
 
-    from sb3_sigma.console import signals_held
+    from sb3_sigma.console import signal_handlers, signals_held
     from sb3_sigma.learning.runs import RunFolder
 
     class Learner:
@@ -279,13 +279,13 @@ def test_ctrl_c_inside_a_model_write_lands_after_the_whole_file_is_in_place(tmp_
             th.save({"k": k, "w": th.arange(1000.0)}, path)
 
     run = RunFolder(tmp_path / "run")
-    with pytest.raises(KeyboardInterrupt):
+    # Python's Ctrl-C handler, also where pytest started with SIGINT ignored (`nohup pytest &`)
+    interrupting = {signal.SIGINT: signal.default_int_handler}
+    with signal_handlers(interrupting), pytest.raises(KeyboardInterrupt):
         run.save_models([[Learner(), Learner()]], k=3)
     saved = sorted(p.name for p in run.models.iterdir())
     assert saved == ["agent0_t0.zip"]  # the first write finished; the second never started
     assert th.load(run.model(0, 0), weights_only=True)["k"] == 3
-
-    from sb3_sigma.console import signal_handlers
 
     held = []
     recording = {signal.SIGTERM: lambda signum, frame: held.append(signum)}
