@@ -18,6 +18,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .draws import uniforms
 from .histories import extend_aoh
 from .problem import DecPOMDP
 
@@ -62,13 +63,7 @@ def _uniforms(rngs: Sequence[np.random.Generator], shape: tuple[int, ...]) -> np
     """``[K, *shape]`` uniforms, row k drawn from ``rngs[k]`` as ``rngs[k].random(shape)`` would."""
     if len(rngs) == 1:  # the same doubles, in the same order, as ``random(shape)``
         return rngs[0].random((1,) + shape)
-    if math.prod(shape) == 1:  # one draw per seed: a scalar draw is ``random(1)[0]``'s double
-        scalars = np.fromiter((rng.random() for rng in rngs), dtype=np.float64, count=len(rngs))
-        return scalars.reshape((len(rngs),) + shape)
-    uniforms = np.empty((len(rngs),) + shape)
-    for k, rng in enumerate(rngs):
-        rng.random(out=uniforms[k])
-    return uniforms
+    return uniforms(rngs, math.prod(shape)).reshape((len(rngs),) + shape)
 
 
 def _inverse_cdf(cdf: np.ndarray, uniforms: np.ndarray) -> np.ndarray:

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ..core.draws import integers_below
 from ..core.policy import deterministic_rule
 
 STRATEGIES = ("individual-actions", "individual-rules", "joint-rules", "sequenced")
@@ -89,6 +90,7 @@ class Exploration:
         actions = greedy
         if explore.any():
             actions = np.array(greedy, dtype=np.int64)
-            for k in np.flatnonzero(explore):
-                actions[k] = rngs[k].integers(0, n_actions, size=greedy.shape[1])
+            exploring = np.flatnonzero(explore)
+            chosen, highs = [rngs[k] for k in exploring], np.full(len(exploring), n_actions)
+            actions[exploring] = integers_below(chosen, highs, actions.shape[1])
         return deterministic_rule(actions, n_actions)

@@ -28,6 +28,7 @@ from numba import njit
 from stable_baselines3.common.buffers import BaseBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
+from ..core.draws import integers_below
 from ..core.inputs import InputLayout
 
 
@@ -666,9 +667,10 @@ class LearnerReplayBuffer(BaseBuffer):
         (a seed not ``learning`` draws nothing and gets its latest episode's slot)."""
         memory = self.memory
         draws = np.full((memory.n_seeds, batch_size), -1, dtype=np.int64)
-        for k, rng in enumerate(self.rngs):
-            if learning is None or learning[k]:
-                draws[k] = rng.integers(0, memory.sizes[k], size=batch_size)
+        drawing = np.arange(memory.n_seeds) if learning is None else np.flatnonzero(learning)
+        if len(drawing):
+            rngs = [self.rngs[k] for k in drawing]
+            draws[drawing] = integers_below(rngs, memory.sizes[drawing], batch_size)
         latest = (memory.pos - 1) % memory.capacity
         return np.where(draws >= 0, memory.window_slots(draws), latest)
 
