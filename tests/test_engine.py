@@ -217,6 +217,48 @@ def test_numba_run_resumes_bit_for_bit(tmp_path, options):
                 assert th.equal(x, y)
 
 
+@pytest.mark.parametrize("optimizer", ["rmsprop", "adam"])
+def test_numba_steps_follow_tensors_replaced_mid_run(tmp_path, optimizer):
+    """The engine keeps numpy views of the parameters and optimizer states between steps; a
+    checkpoint loaded into a trainer that has already stepped replaces the optimizer's state
+    tensors, and the steps that follow write into the new ones, as in the run never
+    interrupted."""
+    config = small(engine="numba", learner="sigma-delta", exploration="sequenced",
+                   optimizer=optimizer)  # fmt: skip
+    whole = trained(config, tmp_path / "whole", 90, [0, 1])
+    half = trained(config, tmp_path / "half", 50, [0, 1])
+    th.save(half.state_dict(), tmp_path / "checkpoint.pt")
+    for _ in range(7):  # steps the checkpoint does not hold
+        half.run_iteration()
+    half.load_state_dict(th.load(tmp_path / "checkpoint.pt", weights_only=False))
+    for _ in range(40):
+        half.run_iteration()
+    for chain_a, chain_b in zip(whole.learners, half.learners, strict=True):
+        for a, b in zip(chain_a, chain_b, strict=True):
+            for x, y in zip(learner_tensors(a), learner_tensors(b), strict=True):
+                assert th.equal(x, y)
+
+
+def test_tensor_views_are_remade_when_a_tensor_moves():
+    from sb3_sigma.learning.dqn import TensorViews
+
+    views, made = TensorViews(), []
+    weight = th.zeros(2, 3)
+
+    def make():
+        made.append(weight.numpy())
+        return made[-1]
+
+    first = views.get("w", [weight], make)
+    assert views.get("w", [weight], make) is first and len(made) == 1
+    weight.add_(1.0)  # written in place: the same view sees it
+    assert views.get("w", [weight], make)[0, 0] == 1.0 and len(made) == 1
+    weight.data = th.full((2, 3), 5.0)  # new storage: a new view
+    assert views.get("w", [weight], make)[0, 0] == 5.0 and len(made) == 2
+    other = th.ones(2, 3)
+    assert views.get("w", [other], lambda: other.numpy()) is not made[-1]
+
+
 def test_engine_setting(tmp_path):
     """``--engine numba`` on a run it cannot take is refused naming the option and the fix; a
     run folder records the engine that ran; a config written before the setting reads as

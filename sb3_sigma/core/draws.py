@@ -20,7 +20,7 @@ from numba import njit
 _UINT32_SPAN = 2**32
 
 
-def _interfaces(rngs: Sequence[np.random.Generator]):
+def bit_generator_interfaces(rngs: Sequence[np.random.Generator]):
     """The bit generators' C functions (shared by one type) and each one's state address, or
     ``None`` where they are not all of one type."""
     kinds = {type(rng.bit_generator) for rng in rngs}
@@ -41,13 +41,13 @@ def integers_below(rngs: Sequence[np.random.Generator], highs: np.ndarray, size:
     :param size: draws per generator.
     """
     highs = np.asarray(highs, dtype=np.int64)
-    interfaces = _interfaces(rngs)
+    interfaces = bit_generator_interfaces(rngs)
     if interfaces is None or highs.min(initial=1) < 1 or highs.max(initial=1) > _UINT32_SPAN:
         pairs = zip(rngs, highs, strict=True)
         return np.stack([rng.integers(0, high, size=size) for rng, high in pairs])
     next_uint32, _, states = interfaces
     out = np.empty((len(rngs), size), dtype=np.int64)
-    _integers_below(next_uint32, states, highs, out)
+    fill_integers_below(next_uint32, states, highs, out)
     return out
 
 
@@ -57,7 +57,7 @@ def uniforms(rngs: Sequence[np.random.Generator], count: int) -> np.ndarray:
     :param rngs: K generators.
     :param count: draws per generator.
     """
-    interfaces = _interfaces(rngs)
+    interfaces = bit_generator_interfaces(rngs)
     if interfaces is None:
         return np.stack([rng.random(count) for rng in rngs])
     _, next_double, states = interfaces
@@ -67,10 +67,12 @@ def uniforms(rngs: Sequence[np.random.Generator], count: int) -> np.ndarray:
 
 
 @njit(cache=True)
-def _integers_below(next_uint32, states, highs, out):
-    """numpy's ``random_bounded_uint64_fill`` with ``off = 0`` and ``rng = high - 1 < 2^32``:
-    Lemire's method on 32-bit draws (``buffered_bounded_lemire_uint32``), or one 32-bit draw
-    where ``rng = 2^32 - 1``, or nothing drawn where ``rng = 0``."""
+def fill_integers_below(next_uint32, states, highs, out):
+    """:func:`integers_below` for compiled callers, into ``out [K, size]`` (``states`` and
+    ``next_uint32`` from :func:`bit_generator_interfaces`, each high in ``[1, 2^32]``): numpy's
+    ``random_bounded_uint64_fill`` with ``off = 0`` and ``rng = high - 1 < 2^32``: Lemire's method
+    on 32-bit draws (``buffered_bounded_lemire_uint32``), or one 32-bit draw where ``rng = 2^32 -
+    1``, or nothing drawn where ``rng = 0``."""
     mask = np.uint64(0xFFFFFFFF)
     for k in range(states.shape[0]):
         state = states[k]

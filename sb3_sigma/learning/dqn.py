@@ -32,7 +32,7 @@ as an ordinary learner); ``save`` of a batch writes the whole batch, which only
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch as th
@@ -136,6 +136,7 @@ class NextStepDQN(DQN):
         self._sparse = False  # see uses_sparse_inputs
         self._next_values: NextValues | None = None  # the numba engine's kept successor values
         self.target_updates = 0  # calls of sync_target (polyak_update writes through .data)
+        self._views = TensorViews()  # the numba engine's numpy views of the tensors
         super().__init__(policy, env, **kwargs)
         self.set_logger(Logger(folder=None, output_formats=[]))  # the trainer logs; SB3 needs one
 
@@ -214,7 +215,7 @@ class NextStepDQN(DQN):
         # The memory is the run's, not the model's: a loaded learner gets none.
         excluded = ["successor", "replay_buffer_kwargs", "last_losses", "sparse_inputs"]
         excluded += ["lazy_rmsprop", "_sparse", "_synced", "engine"]
-        excluded += ["_next_values", "target_updates"]
+        excluded += ["_next_values", "target_updates", "_views"]
         return [*super()._excluded_save_params(), *excluded]
 
     def q_values(self, observations: th.Tensor, target: bool = False) -> th.Tensor:
@@ -384,7 +385,7 @@ class NextStepDQN(DQN):
         """:meth:`train` by the numba engine (:func:`~sb3_sigma.learning.engine.td_step`): the
         same draws and minibatches, the step written in place into the policy's parameters and
         the optimizer's state."""
-        from . import engine
+        from . import compiled_steps, engine
 
         optimizer = self.policy.optimizer
         self._update_learning_rate(optimizer)
@@ -403,90 +404,126 @@ class NextStepDQN(DQN):
                 "step; use RMSprop"
             )
         mask = np.ones(n_seeds, dtype=bool) if learning is None else learning
-        only = {} if learning is None else {"learning": learning}
-        parameters = _layer_arrays(self.q_net)
-        states = [
-            _optimizer_arrays(optimizer, parameter, adam, rows=j == 0)
-            for j, parameter in enumerate(self._layer_parameters())
-        ]
-        if len(states) == 2:  # a linear network: no output layer
-            K = n_seeds
-            states += [(np.zeros((K, 0, 0), np.float32),) * 2, (np.zeros((K, 0), np.float32),) * 2]
-        lazy = isinstance(optimizer, LazyRMSprop)
-        last = optimizer._lazy[self.q_net.layers[0].weight].numpy() if lazy else None
-        last = np.zeros((n_seeds, 0), dtype=np.int64) if last is None else last
+        network, square_avgs, exp_avgs, last, counts = self._engine_arrays(adam)
         buffer, memory = self.replay_buffer, self.replay_buffer.memory
+        if memory.sizes[mask].min(initial=1) < 1:
+            raise ValueError("a seed that learns has no episode in its replay memory yet")
+        next_uint32, generators = buffer.bit_generators()
         losses = np.full((gradient_steps, n_seeds), np.nan)
         beta1, beta2 = group.get("betas", (0.9, 0.999))
-        for step in range(gradient_steps):
-            slots = buffer._draw(batch_size, **only)
-            inputs = memory.row_inputs(buffer.layout, slots)
-            actions, rewards = buffer.actions_and_rewards(slots)
-            if successor is None:
-                targets = rewards
-            else:
-                targets = np.empty(slots.shape, dtype=np.float32)
-                dones = np.zeros(slots.shape, dtype=np.float32)
-                engine.td_targets(rewards, dones, self.gamma, self._successor_values(slots),
-                                  targets)  # fmt: skip
-            clock = 0
-            if adam or lazy:  # Adam's count after this step; the lazy clock before it
-                clock = self._step_count(optimizer) + (1 if adam else 0)
-            engine.td_step(
-                inputs, actions, targets, mask, *parameters,
-                *(s[0] for s in states), *(s[1] for s in states),
-                last, clock, engine.ADAM if adam else engine.RMSPROP, float(group["lr"]),
-                float(group.get("alpha", 0.0)), float(group["eps"]), float(beta1), float(beta2),
-                float(clock), self.loss == "huber", float(self.max_grad_norm), losses[step],
-            )  # fmt: skip
-            for parameter in self._layer_parameters():
-                optimizer.state[parameter]["step"] += 1
+        settings = (
+            engine.ADAM if adam else engine.RMSPROP, float(group["lr"]),
+            float(group.get("alpha", 0.0)), float(group["eps"]), float(beta1), float(beta2),
+            self.loss == "huber", float(self.max_grad_norm), int(batch_size),
+        )  # fmt: skip
+        memory_arrays = memory.arrays()
+        successor_arrays, kept = self._successor_arrays()
+        computed = compiled_steps.train_steps(
+            next_uint32, generators, mask, memory_arrays, memory.reader(buffer.layout),
+            successor_arrays, network, square_avgs, exp_avgs, last, counts, settings, *kept,
+            losses,
+        )  # fmt: skip
+        if self._next_values is not None and kept[0].size:
+            self._next_values.count(gradient_steps * batch_size * n_seeds, computed)
         self._synced = None  # the online network moved: it is no longer the target's copy
         self._n_updates += gradient_steps
-        per_seed = losses.mean(axis=0) if gradient_steps else np.full(n_seeds, np.nan)
+        if gradient_steps == 1:
+            per_seed = losses[0]
+        else:
+            per_seed = losses.mean(axis=0) if gradient_steps else np.full(n_seeds, np.nan)
         with np.errstate(over="ignore"):  # a float32, as torch's loss: past its range it is inf
             per_seed = per_seed.astype(np.float32)
         self._record_losses(per_seed, learning)
 
-    def _successor_values(self, slots: np.ndarray) -> np.ndarray:
-        """The successor's values ``max_a' Qhat(x_{t+1}, a')`` of ``slots`` by the numba engine
-        (double DQN: the target network's value of the online network's choice), kept between
-        target copies (:class:`~sb3_sigma.learning.next_values.NextValues`) where they do not
-        depend on the online network."""
-        from . import engine
+    def _engine_arrays(self, adam: bool) -> tuple[tuple, tuple, tuple, np.ndarray, tuple]:
+        """The numpy views the numba engine steps in place: the network's four arrays
+        (:func:`_layer_arrays`), the optimizer's state of each, as square averages and Adam's
+        first moments (:func:`_optimizer_arrays`), and the lazy RMSprop's clocks (empty
+        ``[K, 0]`` for another optimizer), and each parameter's step count (``float32 [1]``).
+        Kept while no tensor behind them is replaced."""
+        optimizer = self.policy.optimizer
+        own = self._layer_parameters()
+        state = optimizer.state
+        tensors = [*own, *(value for p in own if p in state for value in state[p].values())]
+        lazy = isinstance(optimizer, LazyRMSprop) and own[0] in optimizer._lazy
+        if lazy:
+            tensors.append(optimizer._lazy[own[0]])
 
+        def make() -> tuple:
+            states = [
+                _optimizer_arrays(optimizer, parameter, adam, rows=j == 0)
+                for j, parameter in enumerate(own)
+            ]
+            if len(states) == 2:  # a linear network: no output layer
+                K = self.n_seeds
+                empty = [np.zeros((K, 0, 0), np.float32), np.zeros((K, 0), np.float32)]
+                states += [(empty[0],) * 2, (empty[1],) * 2]
+            last = (
+                optimizer._lazy[own[0]].numpy() if lazy else np.zeros((self.n_seeds, 0), np.int64)
+            )
+            counts = [state[p]["step"].numpy().reshape(1) for p in own]
+            counts += [np.zeros(1, np.float32)] * (4 - len(counts))  # (a linear network)
+            return tuple(s[0] for s in states), tuple(s[1] for s in states), last, tuple(counts)
+
+        return (self._network_arrays(), *self._views.get("optimizer", tensors, make))
+
+    def _network_arrays(self, target: bool = False) -> tuple[np.ndarray, ...]:
+        """The online (or target) network as the numba engine reads it (:func:`_layer_arrays`),
+        kept while no parameter behind it is replaced."""
+        network = self.q_net_target if target else self.q_net
+        parameters = self._layer_parameters(target)
+        return self._views.get(
+            "target" if target else "online", parameters, lambda: tuple(_layer_arrays(network))
+        )
+
+    def _no_network(self) -> tuple[np.ndarray, ...]:
+        """Empty arrays of the types of :meth:`_network_arrays`' (``[K, 0, ...]``): a network the
+        numba engine is given and does not use."""
+        return self._views.get(
+            "none", (), lambda: tuple(np.zeros_like(a[:, :0]) for a in self._network_arrays())
+        )
+
+    def _successor_arrays(self) -> tuple[tuple, tuple]:
+        """What :func:`~sb3_sigma.learning.compiled_steps.train_steps` reads of the successor:
+        ``(present, gamma, reader, target network, online network)``, and the kept values
+        (:class:`~sb3_sigma.learning.next_values.NextValues`) it fills: empty where nothing is
+        kept (no successor; double DQN, whose online network moves at every step)."""
         successor, buffer = self.successor, self.replay_buffer
-        n_actions = successor.action_space.n
-        target = _layer_arrays(successor.q_net_target)
-        online = _layer_arrays(successor.q_net) if self.double_dqn else None
+        nothing = (np.zeros(0, np.float32), np.zeros(0, np.int64))
+        if successor is None:
+            reader = buffer.memory.reader(buffer.layout)
+            return (False, 0.0, reader, self._network_arrays(), self._no_network()), nothing
+        target = successor._network_arrays(target=True)
+        if self.double_dqn:
+            online, kept = successor._network_arrays(), nothing
+        else:
+            online = successor._no_network()
+            if self._next_values is None or self._next_values.memory is not buffer.memory:
+                self._next_values = NextValues(buffer.memory)
+            parameters = successor._layer_parameters(target=True)
+            kept = self._next_values.arrays(parameters, successor.target_updates)
+        reader = buffer.memory.reader(buffer.next_layout)
+        return (True, float(self.gamma), reader, target, online), kept
 
-        def compute(wanted: np.ndarray) -> np.ndarray:
-            next_inputs = buffer.memory.row_inputs(buffer.next_layout, wanted)
-            next_q = np.empty((*wanted.shape, n_actions), dtype=np.float32)
-            engine.q_values(next_inputs, *target, next_q)
-            picked = next_q
-            if online is not None:
-                picked = np.empty_like(next_q)
-                engine.q_values(next_inputs, *online, picked)
-            values = np.empty(wanted.shape, dtype=np.float32)
-            engine.next_values(next_q, picked, online is not None, values)
-            return values
+    def _successor_values(self, slots: np.ndarray) -> np.ndarray:
+        """The successor's values ``max_a' Qhat(x_{t+1}, a')`` of ``slots`` (double DQN: the
+        target network's value of the online network's choice), as the numba engine's steps
+        compute them: kept between target copies where they do not depend on the online
+        network."""
+        from . import compiled_steps
 
-        if online is not None:  # the online network moves at every step: nothing to keep
-            return compute(slots)
-        if self._next_values is None or self._next_values.memory is not buffer.memory:
-            self._next_values = NextValues(buffer.memory)
-        network = successor._layer_parameters(target=True)
-        return self._next_values.lookup(slots, network, successor.target_updates, compute)
+        memory_arrays = self.replay_buffer.memory.arrays()
+        (_, _, reader, target, online), kept = self._successor_arrays()
+        slots = np.asarray(slots, dtype=np.int64)
+        values, computed = compiled_steps.successor_values(
+            slots, memory_arrays, reader, target, online, *kept
+        )
+        if kept[0].size:
+            self._next_values.count(slots.size, computed)
+        return values
 
-    def _layer_parameters(self, target: bool = False) -> list[th.Tensor]:
-        layers = (self.q_net_target if target else self.q_net).layers
-        return [parameter for layer in layers for parameter in (layer.weight, layer.bias)]
-
-    @staticmethod
-    def _step_count(optimizer: th.optim.Optimizer) -> int:
-        state = optimizer.state.get(optimizer.param_groups[0]["params"][0])
-        return int(state["step"]) if state else 0
+    def _layer_parameters(self, target: bool = False) -> tuple[th.Tensor, ...]:
+        return (self.q_net_target if target else self.q_net).layer_parameters
 
     def _steps_in_closed_form(self, observations) -> bool:
         """Whether :meth:`_linear_step` takes this step: a linear network (the small net) on
@@ -787,6 +824,23 @@ def _optimizer_arrays(
     if not adam:
         arrays.append(np.zeros((0,) * arrays[0].ndim, dtype=np.float32))
     return arrays[0], arrays[1]
+
+
+class TensorViews:
+    """Numpy views of tensors, each set made once and kept while the tensors behind it are the
+    same (a tensor replaced, or its storage moved, remakes it). A view holds its tensor, so a
+    kept tensor's id is never reused while the view is kept."""
+
+    def __init__(self) -> None:
+        self._kept: dict[str, tuple[tuple, object]] = {}
+
+    def get(self, name: str, tensors: Sequence[th.Tensor], make: Callable[[], object]) -> object:
+        """The views ``name`` of ``tensors``, made by ``make`` unless they are kept."""
+        key = tuple((id(tensor), tensor.data_ptr()) for tensor in tensors)
+        kept = self._kept.get(name)
+        if kept is None or kept[0] != key:
+            kept = self._kept[name] = (key, make())
+        return kept[1]
 
 
 #: ``sparse_inputs`` of :class:`NextStepDQN`: ``"auto"`` (sparse for wide inputs into a hidden

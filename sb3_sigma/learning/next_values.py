@@ -15,7 +15,7 @@ row's value depends on that row alone, so the targets are bit for bit those comp
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch as th
@@ -38,39 +38,22 @@ class NextValues:
         self.computed = 0  # values computed, for the benchmark's account
         self.drawn = 0
 
-    def lookup(
-        self,
-        slots: np.ndarray,
-        network: Sequence[th.Tensor],
-        updates: int,
-        compute: Callable[[np.ndarray], np.ndarray],
-    ) -> np.ndarray:
-        """The values of ``slots`` (``[K, B]``), ``float32 [K, B]``.
+    def arrays(self, network: Sequence[th.Tensor], updates: int) -> tuple[np.ndarray, np.ndarray]:
+        """The kept values and their stamps, ``[K * capacity]`` each, indexed by ring slot, as
+        :func:`~sb3_sigma.learning.compiled_steps.successor_values` reads and fills them.
 
         :param network: the successor target network's parameters, and ``updates`` the count
             of its target updates: when a parameter has been replaced or written, or the count
-            has moved, since the last lookup, every kept value is dropped (SB3's
+            has moved, since the last call, every kept value is dropped (SB3's
             ``polyak_update`` writes through ``.data``, which no version counter sees).
-        :param compute: the values of a ``[K, B']`` array of slots, ``float32 [K, B']``; it is
-            called at most once, with each seed's missing slots first (the rest of a row is
-            padding: other slots of that seed's draw).
         """
         key = (updates, *((id(p), p.data_ptr(), p._version) for p in network))
         if key != self.key:
             self.stamps.fill(-2)
             self.key = key
-        memory = self.memory
-        ring = memory.ring_slots(slots)
-        written = memory.stamps[slots]
-        stamps, values = self.stamps.reshape(-1), self.values.reshape(-1)
-        missing = stamps[ring].reshape(slots.shape) != written
-        self.drawn += slots.size
-        if missing.any():
-            width = int(missing.sum(axis=1).max())
-            order = np.argsort(~missing, axis=1, kind="stable")[:, :width]
-            wanted = np.take_along_axis(slots, order, axis=1)
-            at = memory.ring_slots(wanted)
-            values[at] = compute(wanted).reshape(-1)
-            stamps[at] = memory.stamps[wanted].reshape(-1)
-            self.computed += wanted.size
-        return values[ring].reshape(slots.shape)
+        return self.values.reshape(-1), self.stamps.reshape(-1)
+
+    def count(self, drawn: int, computed: int) -> None:
+        """Account for a lookup of ``drawn`` values that computed ``computed`` of them."""
+        self.drawn += drawn
+        self.computed += computed

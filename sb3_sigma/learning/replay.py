@@ -28,7 +28,7 @@ from numba import njit
 from stable_baselines3.common.buffers import BaseBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
-from ..core.draws import integers_below
+from ..core.draws import bit_generator_interfaces, integers_below
 from ..core.inputs import InputLayout
 
 
@@ -470,6 +470,15 @@ class EpisodeMemory:
         :param layout: the input layout of (agent, t).
         :param slots: ``[K, B]``, one row of slots per seed.
         """
+        return _row_inputs(
+            np.asarray(slots, dtype=np.int64), self.capacity, _flat(self.histories),
+            *self.reader(layout),
+        )  # fmt: skip
+
+    def reader(self, layout: InputLayout) -> tuple:
+        """What the compiled readers read for ``layout``: ``(agent, t, history table in
+        compressed sparse rows, sigma part, rules part)``, each part ``(column arrays, width,
+        first input column)`` (width 0: the layout has no such part)."""
         parts = []
         for columns, part, size in (
             (self.sigmas, layout.sigma_columns, layout.sigma_size),
@@ -477,9 +486,15 @@ class EpisodeMemory:
         ):
             column = columns[layout.t] if size else _NO_COLUMN
             parts.append((column.arrays(), size, part.start if size else 0))
-        return _row_inputs(
-            np.asarray(slots, dtype=np.int64), self.capacity, _flat(self.histories), layout.agent,
-            layout.t, _history_csr(layout.history_table), *parts,
+        return (layout.agent, layout.t, _history_csr(layout.history_table), *parts)
+
+    def arrays(self) -> tuple:
+        """The episodes as the compiled readers read them: ``(capacity, pos, starts, sizes,
+        histories, actions, rewards, stamps)``, the per-step arrays indexed by ring slot
+        (``k * capacity + slot``, :meth:`ring_slots`)."""
+        return (
+            self.capacity, self.pos, self.starts, self.sizes, _flat(self.histories),
+            _flat(self.actions), _flat(self.rewards), self.stamps,
         )  # fmt: skip
 
     def sparse_inputs(
@@ -620,6 +635,7 @@ class LearnerReplayBuffer(BaseBuffer):
         super().__init__(capacity, observation_space, action_space, device, n_envs=n_envs)
         self.memory, self.layout, self.next_layout = memory, layout, next_layout
         self.rngs = [np.random.default_rng(seed) for seed in seeds]
+        self._bit_generators: tuple | None = None
 
     def size(self) -> int:
         return 0 if self.memory is None else self.memory.size
@@ -673,6 +689,21 @@ class LearnerReplayBuffer(BaseBuffer):
             draws[drawing] = integers_below(rngs, memory.sizes[drawing], batch_size)
         latest = (memory.pos - 1) % memory.capacity
         return np.where(draws >= 0, memory.window_slots(draws), latest)
+
+    def bit_generators(self) -> tuple:
+        """The samplers' bit generators as compiled code calls them
+        (:func:`~sb3_sigma.core.draws.bit_generator_interfaces`): ``(next_uint32, state
+        addresses [K])``. The generators stay the same objects for the buffer's life (a loaded
+        state is written into them), so this is computed once."""
+        if self._bit_generators is None:
+            interfaces = bit_generator_interfaces(self.rngs)
+            if interfaces is None:
+                raise ValueError("the samplers' generators are not all of one kind")
+            self._bit_generators = interfaces[0], interfaces[2]
+        return self._bit_generators
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_bit_generators": None}  # C function pointers do not pickle
 
     def actions_and_rewards(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Learner (i, t)'s stored actions and rewards in ``slots`` (``[K, B]``), each

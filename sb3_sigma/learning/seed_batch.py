@@ -145,6 +145,11 @@ class SeedBatchedQNetwork(BasePolicy):
             generator = th.Generator().manual_seed(seed)
             for layer in self.layers:
                 layer.reset_seed(k, generator, weight_init)
+        #: every layer's weight and bias, in order (held here: a module walk costs more than the
+        #: numba engine's step of a few seeds; the parameters are never replaced, only written)
+        self.layer_parameters = tuple(
+            p for layer in self.layers for p in (layer.weight, layer.bias)
+        )
 
     @property
     def n_seeds(self) -> int:
