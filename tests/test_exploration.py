@@ -74,3 +74,41 @@ def test_rules_of_a_batch_are_each_seeds_own(strategy):
         np.testing.assert_array_equal(together[k], alone[0])
         if strategy != "individual-actions":
             assert (together[k].argmax(axis=1) == greedy[k]).all() != explore[k]
+
+
+@pytest.mark.parametrize("strategy", ["individual-actions", "individual-rules", "sequenced"])
+def test_rules_of_a_batch_are_numpys_rules_and_draws(strategy):
+    """The compiled rules: an exploring seed's rule is ``integers(0, A, n_aoh)`` of its own
+    generator, the others greedy, epsilon-soft under individual actions with numpy's arithmetic,
+    and the generators are left where numpy's draws leave them."""
+    K, n_aoh, A = 6, 27, 3
+    greedy = np.random.default_rng(9).integers(0, A, size=(K, n_aoh))
+    explore = np.array([True, False, True, True, False, False])
+    if strategy == "individual-actions":
+        explore[:] = False
+    epsilon = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 1.0])
+    rngs, reference = ([np.random.default_rng(s) for s in range(K)] for _ in range(2))
+    rule = Exploration(strategy, epsilon).rules(greedy, A, explore, rngs)
+    for k in range(K):
+        actions = reference[k].integers(0, A, size=n_aoh) if explore[k] else greedy[k]
+        expected = deterministic_rule(actions, A)
+        if strategy == "individual-actions":
+            expected = epsilon[k] / A + (1.0 - epsilon[k]) * expected
+        np.testing.assert_array_equal(rule[k], expected)
+        assert rngs[k].random() == reference[k].random()
+
+
+def test_greedy_actions_are_torchs_argmax():
+    import torch as th
+
+    from sb3_sigma.learning.planning import greedy_actions
+
+    q = np.random.default_rng(3).integers(-2, 3, size=(5, 40, 4)).astype(np.float32)  # ties
+    greedy, finite = greedy_actions(q)
+    np.testing.assert_array_equal(greedy, th.from_numpy(q).argmax(dim=2).numpy())
+    assert finite.all()
+    q[1, 3, 2], q[1, 4, 0], q[1, 4, 3], q[2, 0, 1] = np.nan, np.nan, np.nan, np.inf
+    q[3, 5] = -np.inf
+    greedy, finite = greedy_actions(q)
+    np.testing.assert_array_equal(greedy, th.from_numpy(q).argmax(dim=2).numpy())
+    assert list(finite) == [True, False, False, False, True]

@@ -15,9 +15,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+from numba import njit
 
-from ..core.draws import integers_below
-from ..core.policy import deterministic_rule
+from ..core.draws import bit_generator_interfaces, fill_integers_below, integers_below
 
 STRATEGIES = ("individual-actions", "individual-rules", "joint-rules", "sequenced")
 
@@ -25,7 +25,12 @@ STRATEGIES = ("individual-actions", "individual-rules", "joint-rules", "sequence
 def epsilon_soft_rule(greedy: np.ndarray, n_actions: int, epsilon: float) -> np.ndarray:
     """Epsilon-greedy as a stochastic rule (thesis Alg. 5, Eq. 6.4.1): ``[..., n_aoh, A]`` for
     greedy actions ``[..., n_aoh]``."""
-    return epsilon / n_actions + (1.0 - epsilon) * deterministic_rule(greedy, n_actions)
+    greedy = np.asarray(greedy, dtype=np.int64)
+    rows = np.ascontiguousarray(greedy.reshape(-1, greedy.shape[-1]))
+    epsilons, explore = np.full(len(rows), float(epsilon)), np.zeros(len(rows), dtype=np.bool_)
+    rule = np.empty((*rows.shape, n_actions))
+    _rules(rows, True, epsilons, explore, _NOTHING_DRAWN[0], _NOTHING_DRAWN[2], rule)
+    return rule.reshape(*greedy.shape, n_actions)
 
 
 class Exploration:
@@ -82,15 +87,47 @@ class Exploration:
             own generator (one ``integers`` draw of ``n_aoh`` actions), no other seed draws.
         :return: ``float64 [K, n_aoh, n_actions]``.
         """
-        if self.strategy == "individual-actions":
-            epsilon = self.epsilon
-            if np.ndim(epsilon):  # one per seed
-                epsilon = np.asarray(epsilon, dtype=np.float64)[:, None, None]
-            return epsilon_soft_rule(greedy, n_actions, epsilon)
-        actions = greedy
-        if explore.any():
-            actions = np.array(greedy, dtype=np.int64)
-            exploring = np.flatnonzero(explore)
-            chosen, highs = [rngs[k] for k in exploring], np.full(len(exploring), n_actions)
-            actions[exploring] = integers_below(chosen, highs, actions.shape[1])
-        return deterministic_rule(actions, n_actions)
+        greedy = np.ascontiguousarray(greedy, dtype=np.int64)
+        explore = np.ascontiguousarray(explore, dtype=np.bool_)
+        K = greedy.shape[0]
+        soft = self.strategy == "individual-actions"
+        epsilons = np.ascontiguousarray(self.seed_epsilons(K)) if soft else np.zeros(K)
+        exploring = np.flatnonzero(explore)
+        interfaces = bit_generator_interfaces(rngs) if len(exploring) else None
+        if len(exploring) and interfaces is None:  # generators of mixed kinds: numpy's draws
+            greedy = greedy.copy()
+            highs = np.full(len(exploring), n_actions)
+            greedy[exploring] = integers_below([rngs[k] for k in exploring], highs, greedy.shape[1])
+            explore = np.zeros_like(explore)
+        next_uint32, _, states = interfaces or _NOTHING_DRAWN
+        rule = np.empty((*greedy.shape, n_actions))
+        _rules(greedy, soft, epsilons, explore, next_uint32, states, rule)
+        return rule
+
+
+#: A generator, and its interfaces, that :func:`_rules` is given where it draws nothing.
+_NO_GENERATOR = np.random.default_rng(0)
+_NOTHING_DRAWN = bit_generator_interfaces([_NO_GENERATOR])
+
+
+@njit(cache=True)
+def _rules(greedy, soft, epsilons, explore, next_uint32, states, out):
+    """:meth:`Exploration.rules` into ``out [K, n_aoh, A]``: an exploring seed's random rule
+    drawn from its generator (``states[k]``), every other seed's greedy one, epsilon-soft under
+    individual actions (Eq. 6.4.1, numpy's arithmetic)."""
+    K, n_aoh, A = out.shape
+    drawn = np.empty((1, n_aoh), dtype=np.int64)
+    highs = np.full(1, A, dtype=np.int64)
+    for k in range(K):
+        actions = greedy[k]
+        if explore[k]:
+            fill_integers_below(next_uint32, states[k : k + 1], highs, drawn)
+            actions = drawn[0]
+        for h in range(n_aoh):
+            for a in range(A):
+                out[k, h, a] = 0.0
+            out[k, h, actions[h]] = 1.0
+        if soft:
+            for h in range(n_aoh):
+                for a in range(A):
+                    out[k, h, a] = epsilons[k] / A + (1.0 - epsilons[k]) * out[k, h, a]

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch as th
+from numba import njit
 
 from ..core.inputs import InputLayout
 from ..core.policy import deterministic_rule
@@ -106,15 +107,14 @@ def plan_episode(
                 th.from_numpy(layout.history_table).to(learner.device),
                 th.from_numpy(np.concatenate(parts, axis=1)).to(learner.device),
             )
-            if not th.isfinite(q).all():
-                finite = th.isfinite(q).flatten(1).all(dim=1).cpu().numpy()
+            greedy, finite = greedy_actions(q.cpu().numpy())
+            if not finite.all():
                 if strict:
                     k = int(np.argmin(finite))
                     seed = f"seed {learner.seeds[k]}, " * (n_seeds > 1)
                     raise DivergedError(f"{seed}agent {i} at t={t} has non-finite Q-values")
                 for k in np.flatnonzero(~finite & (diverged == "")):
                     diverged[k] = f"agent {i} at t={t} has non-finite Q-values"
-            greedy = q.argmax(dim=2).cpu().numpy()
             n_actions = q.shape[2]
             if exploration is None:
                 rule = deterministic_rule(greedy, n_actions)
@@ -133,6 +133,32 @@ def plan_episode(
         if sees_rules:
             rule_rows.append(np.concatenate([empty, *earlier], axis=1))
     return Plan(rules, sigmas, rule_rows, diverged, rewards)
+
+
+def greedy_actions(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each history's greedy action of every seed, ``int64 [K, n_aoh]``, as torch's ``argmax``
+    over the actions of ``q`` (``[K, n_aoh, A]``) gives it (the first largest; a NaN counts as
+    the largest), and whether each seed's Q-values are all finite, ``bool [K]``."""
+    greedy = np.empty(q.shape[:2], dtype=np.int64)
+    finite = np.empty(q.shape[0], dtype=np.bool_)
+    _greedy_actions(q, greedy, finite)
+    return greedy, finite
+
+
+@njit(cache=True)
+def _greedy_actions(q, greedy, finite):
+    K, n_aoh, A = q.shape
+    for k in range(K):
+        finite[k] = True
+        for h in range(n_aoh):
+            best = 0
+            for a in range(A):
+                x = q[k, h, a]
+                if not np.isfinite(x):
+                    finite[k] = False
+                if a and not np.isnan(q[k, h, best]) and (np.isnan(x) or x > q[k, h, best]):
+                    best = a
+            greedy[k, h] = best
 
 
 def greedy_policies(
