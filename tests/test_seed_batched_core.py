@@ -12,6 +12,7 @@ from random_models import random_policy, random_problem
 
 import sb3_sigma.core.statistic as statistic
 from sb3_sigma.core.evaluation import evaluate_policies_batch, evaluate_policy
+from sb3_sigma.core.histories import extend_aoh
 from sb3_sigma.core.policy import (
     best_response,
     best_response_batch,
@@ -29,10 +30,12 @@ from sb3_sigma.core.policy import (
 )
 from sb3_sigma.core.problems import dectiger
 from sb3_sigma.core.simulate import (
+    episodes_batch,
     sample_rows,
     sample_rows_batch,
     simulate_returns,
     simulate_returns_batch,
+    transition,
 )
 from sb3_sigma.core.solve import solve
 from sb3_sigma.core.statistic import (
@@ -212,6 +215,40 @@ def test_simulate_returns_batch_is_the_loop_bitwise(name, horizon, n_seeds):
         for k, policy in enumerate(policies)
     ]
     np.testing.assert_array_equal(got, np.stack(want))
+
+
+@pytest.mark.parametrize(("name", "horizon", "n_seeds"), [("dectiger", 4, 3), ("random3", 3, 8)])
+def test_compiled_episodes_are_the_step_by_step_episodes(name, horizon, n_seeds):
+    """One compiled call for K episodes draws what sampling step by step draws: the same
+    histories, actions, rewards and joint actions, and the generators left in the same state."""
+    problem = PROBLEMS[name]
+    rules = stack_joint_policies(seed_policies(problem, horizon, n_seeds, "stochastic"))
+    env, agents = ([np.random.default_rng([k, s]) for k in range(n_seeds)] for s in (1, 2))
+    got = episodes_batch(problem, rules, env, agents)
+    env, agents = ([np.random.default_rng([k, s]) for k in range(n_seeds)] for s in (1, 2))
+    n, K, seeds = problem.n_agents, n_seeds, np.arange(n_seeds)
+    state = sample_rows_batch(np.broadcast_to(problem.b0, (K, problem.n_states)), env)
+    current = np.zeros((K, n), dtype=np.int64)
+    histories, actions = np.zeros((K, n, horizon), np.int64), np.zeros((K, n, horizon), np.int64)
+    rewards, joint_actions = np.zeros((K, horizon)), np.zeros((K, horizon), np.int64)
+    for t in range(horizon):
+        histories[:, :, t] = current
+        for i in range(n):
+            actions[:, i, t] = sample_rows_batch(rules[t][i][seeds, current[:, i]], agents)
+        joint_actions[:, t] = np.ravel_multi_index(tuple(actions[:, :, t].T), problem.n_actions)
+        rewards[:, t], state, joint_observation = transition(
+            problem, state, joint_actions[:, t], env
+        )
+        observations = np.unravel_index(joint_observation, problem.n_observations)
+        for i, (A, O) in enumerate(zip(problem.n_actions, problem.n_observations, strict=True)):
+            current[:, i] = extend_aoh(current[:, i], actions[:, i, t], observations[i], A, O)
+    for got_array, want in zip(got, (histories, actions, rewards, joint_actions), strict=True):
+        np.testing.assert_array_equal(got_array, want)
+    assert actions.std() > 0 and len(np.unique(histories[:, :, -1])) > 1  # episodes differ
+    env_after, agents_after = ([np.random.default_rng([k, s]) for k in range(K)] for s in (1, 2))
+    episodes_batch(problem, rules, env_after, agents_after)
+    for a, b in zip([*env, *agents], [*env_after, *agents_after], strict=True):
+        assert a.random() == b.random()
 
 
 @pytest.mark.parametrize(("name", "horizon", "n_seeds", "kind"), CASES)

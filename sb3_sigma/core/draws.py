@@ -22,7 +22,12 @@ _UINT32_SPAN = 2**32
 
 def bit_generator_interfaces(rngs: Sequence[np.random.Generator]):
     """The bit generators' C functions (shared by one type) and each one's state address, or
-    ``None`` where they are not all of one type."""
+    ``None`` where they are not all of one type. Kept for the generators last asked about (with
+    them, so that their states stay where the addresses point)."""
+    key = tuple(rngs)
+    kept = _INTERFACES.get(key)
+    if kept is not None:
+        return kept
     kinds = {type(rng.bit_generator) for rng in rngs}
     if len(kinds) != 1:
         return None
@@ -30,7 +35,14 @@ def bit_generator_interfaces(rngs: Sequence[np.random.Generator]):
     states = np.fromiter(
         (rng.bit_generator.ctypes.state_address for rng in rngs), dtype=np.uint64, count=len(rngs)
     )
-    return first.next_uint32, first.next_double, states
+    if len(_INTERFACES) >= 64:
+        _INTERFACES.clear()
+    _INTERFACES[key] = kept = (first.next_uint32, first.next_double, states)
+    return kept
+
+
+#: :func:`bit_generator_interfaces` of recent tuples of generators.
+_INTERFACES: dict[tuple, tuple] = {}
 
 
 def integers_below(rngs: Sequence[np.random.Generator], highs: np.ndarray, size: int) -> np.ndarray:

@@ -1,5 +1,6 @@
 """Sampling: one draw per row of a batch of distributions, and many episodes of a joint policy
-at once (the simulated means of an evaluation), with numpy only.
+at once (the simulated means of an evaluation), with numpy; and the training episodes of K seeds
+in one compiled call (:func:`episodes_batch`), drawing what the numpy functions draw.
 
 The ``*_batch`` forms do the same for K independent seeds in lockstep, each seed drawing from its
 own ``Generator``: seed k's draws use its generator alone, the same uniforms in the same order as
@@ -17,8 +18,9 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from numba import njit
 
-from .draws import uniforms
+from .draws import bit_generator_interfaces, uniforms
 from .histories import extend_aoh
 from .problem import DecPOMDP
 
@@ -227,3 +229,79 @@ def _checked_rule(
             f"(or {list(seed_shape + (n_aoh,))} of actions)"
         )
     return rule
+
+
+def episodes_batch(
+    problem: DecPOMDP,
+    rules: Sequence[Sequence[np.ndarray]],
+    env_rngs: Sequence[np.random.Generator],
+    rngs: Sequence[np.random.Generator],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One episode of each of K seeds in lockstep, every agent acting by its rule of each step
+    after its AOH, in one compiled call. Seed k draws from its own generators alone, in the order
+    of :func:`sample_rows_batch` and :func:`transition` step by step: from ``env_rngs[k]`` the
+    start state, then at every step the next state and the joint observation; from
+    ``rngs[k]`` every agent's action, agent by agent; the same draws and the same indices.
+
+    :param rules: ``rules[t][i]``, agent i's rule at t of every seed, ``float64 [K, n_aoh, A^i]``.
+    :param env_rngs: K generators of the environment, one per seed.
+    :param rngs: K generators of the agents' actions, one per seed.
+    :raises ValueError: generators of mixed bit-generator kinds in one list.
+    :return: each agent's AOH index and action at each step, ``int64 [K, n, h]`` each; the team
+        reward ``R[s, ja]`` and the joint action of each step, ``[K, h]`` (float64, int64).
+    """
+    env, agents = bit_generator_interfaces(env_rngs), bit_generator_interfaces(rngs)
+    if env is None or agents is None:
+        raise ValueError("each list of generators must hold generators of one kind")
+    K, n, h = len(rngs), problem.n_agents, len(rules)
+    flat = tuple(np.ascontiguousarray(rule, dtype=np.float64) for joint in rules for rule in joint)
+    histories, actions = np.zeros((K, n, h), np.int64), np.zeros((K, n, h), np.int64)
+    rewards, joint_actions = np.zeros((K, h)), np.zeros((K, h), np.int64)
+    _episodes(
+        problem.b0, problem.T, problem.O, problem.R, np.array(problem.n_actions, np.int64),
+        np.array(problem.n_observations, np.int64), flat, env[1], env[2], agents[1], agents[2],
+        histories, actions, rewards, joint_actions,
+    )  # fmt: skip
+    return histories, actions, rewards, joint_actions
+
+
+@njit(cache=True, inline="always")
+def _sample_index(row, u):
+    """:func:`_inverse_cdf` of one row: the cumulative sums left to right (``np.cumsum``), then
+    how many are at most ``u`` times the total."""
+    total = 0.0
+    for j in range(row.shape[0]):
+        total += row[j]
+    threshold = u * total
+    cumulative, index = 0.0, 0
+    for j in range(row.shape[0]):
+        cumulative += row[j]
+        index += cumulative <= threshold
+    return index
+
+
+@njit(cache=True)
+def _episodes(b0, T, O, R, n_actions, n_observations, rules, env_double, env_states,
+              agent_double, agent_states, histories, actions, rewards, joint_actions):  # fmt: skip
+    K, n, h = histories.shape
+    current = np.zeros(n, np.int64)
+    for k in range(K):
+        env, agent = env_states[k], agent_states[k]
+        state = _sample_index(b0, env_double(env))
+        current[:] = 0
+        for t in range(h):
+            joint = 0
+            for i in range(n):
+                histories[k, i, t] = current[i]
+                a = _sample_index(rules[t * n + i][k, current[i]], agent_double(agent))
+                actions[k, i, t] = a
+                joint = joint * n_actions[i] + a
+            joint_actions[k, t] = joint
+            rewards[k, t] = R[state, joint]
+            state = _sample_index(T[state, joint], env_double(env))
+            observation = _sample_index(O[joint, state], env_double(env))
+            for i in range(n - 1, -1, -1):  # the joint observation, unravelled (C order)
+                o = observation % n_observations[i]
+                observation //= n_observations[i]
+                A, Oi = n_actions[i], n_observations[i]
+                current[i] = current[i] * (A * Oi) + actions[k, i, t] * Oi + o  # extend_aoh

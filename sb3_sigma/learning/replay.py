@@ -635,7 +635,6 @@ class LearnerReplayBuffer(BaseBuffer):
         super().__init__(capacity, observation_space, action_space, device, n_envs=n_envs)
         self.memory, self.layout, self.next_layout = memory, layout, next_layout
         self.rngs = [np.random.default_rng(seed) for seed in seeds]
-        self._bit_generators: tuple | None = None
 
     def size(self) -> int:
         return 0 if self.memory is None else self.memory.size
@@ -693,17 +692,11 @@ class LearnerReplayBuffer(BaseBuffer):
     def bit_generators(self) -> tuple:
         """The samplers' bit generators as compiled code calls them
         (:func:`~sb3_sigma.core.draws.bit_generator_interfaces`): ``(next_uint32, state
-        addresses [K])``. The generators stay the same objects for the buffer's life (a loaded
-        state is written into them), so this is computed once."""
-        if self._bit_generators is None:
-            interfaces = bit_generator_interfaces(self.rngs)
-            if interfaces is None:
-                raise ValueError("the samplers' generators are not all of one kind")
-            self._bit_generators = interfaces[0], interfaces[2]
-        return self._bit_generators
-
-    def __getstate__(self) -> dict:
-        return {**self.__dict__, "_bit_generators": None}  # C function pointers do not pickle
+        addresses [K])``."""
+        interfaces = bit_generator_interfaces(self.rngs)
+        if interfaces is None:
+            raise ValueError("the samplers' generators are not all of one kind")
+        return interfaces[0], interfaces[2]
 
     def actions_and_rewards(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Learner (i, t)'s stored actions and rewards in ``slots`` (``[K, B]``), each

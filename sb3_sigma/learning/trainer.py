@@ -60,9 +60,8 @@ from gymnasium.utils import seeding
 
 from ..core.evaluation import beats, evaluate_policies_batch, known_optimum
 from ..core.forcing import parse_forced_policy, reachable_follows
-from ..core.histories import extend_aoh
 from ..core.problems import load_problem
-from ..core.simulate import sample_rows_batch, transition
+from ..core.simulate import episodes_batch, sample_rows_batch
 from ..errors import ConfigError, DivergedError, RunError
 from .allocator import keep_freed_memory
 from .config import LARGEST_SEED, MAX_SEEDS, RunConfig, flag, is_thesis_budget, seeds_label
@@ -346,40 +345,27 @@ class Trainer:
                     learner.sync_target()
 
     def _simulate(self, plan: Plan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One episode of every seed by its planned rules, stepped by
-        :func:`~sb3_sigma.core.simulate.transition`: the AOH indices and actions ``[K, n, h]``
+        """One episode of every seed by its planned rules
+        (:func:`~sb3_sigma.core.simulate.episodes_batch`): the AOH indices and actions ``[K, n, h]``
         and each agent's (scaled) reward ``[K, n, h]``: the sampled (or forced) reward, the same
         for every agent, or with ``expected_rewards`` each agent's expected reward after its AOH
         and action (:attr:`~sb3_sigma.learning.planning.Plan.agent_rewards`)."""
         problem, h, n, K = self.problem, self.config.horizon, self.problem.n_agents, self.n_seeds
-        state = sample_rows_batch(np.broadcast_to(problem.b0, (K, problem.n_states)), self.env_rngs)
-        current = np.zeros((K, n), dtype=np.int64)
-        histories = np.zeros((K, n, h), dtype=np.int64)
-        actions = np.zeros((K, n, h), dtype=np.int64)
+        histories, actions, team, joint_actions = episodes_batch(
+            problem, plan.rules, self.env_rngs, self.rngs
+        )
+        if self.forced is not None:
+            forced_reward = np.where(joint_actions == np.asarray(self.forced[:h]), 0.0, -10.0)
+            team = np.where(self.forcing[:, None], forced_reward, team)
         rewards = np.zeros((K, n, h), dtype=np.float32)
-        seeds = np.arange(K)
-        for t in range(h):
-            histories[:, :, t] = current
-            for i in range(n):
-                rows = plan.rules[t][i][seeds, current[:, i]]
-                actions[:, i, t] = sample_rows_batch(rows, self.rngs)
-            joint_action = np.ravel_multi_index(tuple(actions[:, :, t].T), problem.n_actions)
-            reward, state, joint_observation = transition(
-                problem, state, joint_action, self.env_rngs
-            )
-            if self.forced is not None:
-                forced_reward = np.where(joint_action == self.forced[t], 0.0, -10.0)
-                reward = np.where(self.forcing, forced_reward, reward)
-            if plan.agent_rewards is None:
-                rewards[:, :, t] = (reward * self.config.reward_scale)[:, None]
-            else:
+        if plan.agent_rewards is None:
+            rewards[...] = (team * self.config.reward_scale)[:, None, :]
+        else:
+            seeds = np.arange(K)
+            for t in range(h):
                 for i, table in enumerate(plan.agent_rewards[t]):
                     expected = table[seeds, histories[:, i, t], actions[:, i, t]]
                     rewards[:, i, t] = expected * self.config.reward_scale
-            observations = np.unravel_index(joint_observation, problem.n_observations)
-            for i in range(n):
-                A, O = problem.n_actions[i], problem.n_observations[i]
-                current[:, i] = extend_aoh(current[:, i], actions[:, i, t], observations[i], A, O)
         return histories, actions, rewards
 
     def _diverge(self, why: Sequence[str], at: int) -> None:
