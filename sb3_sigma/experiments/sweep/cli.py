@@ -8,7 +8,6 @@ from pathlib import Path
 from ...console import duration_text, positive_float, positive_int
 from ...errors import ConfigError
 from ..experiment import load_experiment, parse_assignments
-from .costs import load_costs
 from .executors import ENGINES
 from .export import exported_seeds
 from .manifest import MANIFEST
@@ -64,11 +63,8 @@ def main(args: argparse.Namespace) -> int:
         )  # fmt: skip
 
     plan = planned(only, args.seeds)
-    if plan.process_hours:
-        costs = load_costs()
-        for name, (seeds, hours) in plan.process_hours.items():
-            print(f"{name}: {seeds} seeds per process, about {hours:.1f} h each (costs measured "
-                  f"{costs.measured} on {costs.machine})")  # fmt: skip
+    for name, (seeds, hours) in plan.process_hours.items():
+        print(f"{name}: {seeds} seeds per process, about {hours:.1f} h each ({plan.costs_source})")
     # --from-export copies every run the export holds, of every configuration (with --only too)
     # and every seed (with fewer --seeds too), so that the next export loses none of them
     everything = None

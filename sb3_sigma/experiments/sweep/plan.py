@@ -87,6 +87,8 @@ class SweepPlan:
         ``None`` where ``seeds_per_process`` decides.
     :param process_hours: with ``hours_per_process``, per configuration its seeds per process
         and the hours such a process is predicted to take (:mod:`.costs`).
+    :param costs_source: with ``hours_per_process``, where those costs come from, in words
+        (``costs measured DATE on MACHINE``).
     """
 
     experiment: Experiment
@@ -100,6 +102,7 @@ class SweepPlan:
     batch_arguments: dict[str, tuple[str, ...]] = field(default_factory=dict)
     hours_per_process: float | None = None
     process_hours: dict[str, tuple[int, float]] = field(default_factory=dict)
+    costs_source: str = ""
 
     @property
     def budget_words(self) -> str:
@@ -226,7 +229,7 @@ def plan_sweep(
     return SweepPlan(
         experiment, budget, all(thesis_flags), out_dir, tuple(runs), configs,
         dict(overrides or {}), seeds_per_process, batch_arguments, hours_per_process,
-        process_hours,
+        process_hours, f"costs measured {costs.measured} on {costs.machine}" if costs else "",
     )  # fmt: skip
 
 
