@@ -4,11 +4,10 @@ successor's target network (kept between target copies), and the TD step of
 :func:`~sb3_sigma.learning.engine.td_step`.
 
 It makes exactly the draws and computes exactly the numbers of the same steps taken one
-operation at a time (:meth:`LearnerReplayBuffer._draw
-<sb3_sigma.learning.replay.LearnerReplayBuffer._draw>`, :meth:`EpisodeMemory.row_inputs
-<sb3_sigma.learning.replay.EpisodeMemory.row_inputs>`, :class:`~sb3_sigma.learning.next_values.
-NextValues`); it only leaves out the Python between them, which costs more than the arithmetic
-for a few seeds.
+operation at a time (:func:`~sb3_sigma.learning.replay.draw_slots`,
+:meth:`EpisodeMemory.row_inputs <sb3_sigma.learning.replay.EpisodeMemory.row_inputs>`,
+:class:`~sb3_sigma.learning.next_values.NextValues`); it only leaves out the Python between
+them, which costs more than the arithmetic for a few seeds.
 
 The arrays come as tuples, each built by its owner: ``memory`` by
 :meth:`EpisodeMemory.arrays <sb3_sigma.learning.replay.EpisodeMemory.arrays>`, a ``reader`` (what
@@ -22,31 +21,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..core.draws import fill_integers_below
 from .engine import ADAM, next_values, q_values, td_step, td_targets
-from .replay import _row_inputs
-
-
-@njit(cache=True)
-def draw_slots(next_uint32, states, learning, memory, out):
-    """Each seed's minibatch slots ``out [K, B]``: uniform over its window of the memory, drawn
-    from its own generator (numpy's ``integers(0, size, B)``); a seed not ``learning`` draws
-    nothing and gets its latest episode's slot.
-
-    :param states: the bit generators' state addresses, one per seed (``uint64 [K]``).
-    :param learning: ``bool [K]``.
-    """
-    capacity, pos, starts, sizes = memory[0], memory[1], memory[2], memory[3]
-    K, B = out.shape
-    latest = (pos - 1) % capacity
-    for k in range(K):
-        if learning[k]:
-            fill_integers_below(next_uint32, states[k : k + 1], sizes[k : k + 1], out[k : k + 1])
-            for b in range(B):
-                out[k, b] = (starts[k] + out[k, b]) % capacity
-        else:
-            for b in range(B):
-                out[k, b] = latest
+from .replay import _row_inputs, draw_slots
 
 
 @njit(cache=True)

@@ -382,9 +382,9 @@ class NextStepDQN(DQN):
     def _compiled_train(
         self, gradient_steps: int, batch_size: int, learning: np.ndarray | None
     ) -> None:
-        """:meth:`train` by the numba engine (:func:`~sb3_sigma.learning.engine.td_step`): the
-        same draws and minibatches, the step written in place into the policy's parameters and
-        the optimizer's state."""
+        """:meth:`train` by the numba engine, every step in one compiled call
+        (:func:`~sb3_sigma.learning.compiled_steps.train_steps`): the same draws and minibatches,
+        the steps written in place into the policy's parameters and the optimizer's state."""
         from . import compiled_steps, engine
 
         optimizer = self.policy.optimizer

@@ -28,7 +28,7 @@ from numba import njit
 from stable_baselines3.common.buffers import BaseBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
-from ..core.draws import bit_generator_interfaces, integers_below
+from ..core.draws import bit_generator_interfaces, fill_integers_below
 from ..core.inputs import InputLayout
 
 
@@ -679,15 +679,16 @@ class LearnerReplayBuffer(BaseBuffer):
 
     def _draw(self, batch_size: int, learning: np.ndarray | None = None) -> np.ndarray:
         """Each seed's slots ``[K, B]``: uniform over its window, drawn from its own generator
-        (a seed not ``learning`` draws nothing and gets its latest episode's slot)."""
+        (a seed not ``learning`` draws nothing and gets its latest episode's slot;
+        :func:`draw_slots`)."""
         memory = self.memory
-        draws = np.full((memory.n_seeds, batch_size), -1, dtype=np.int64)
-        drawing = np.arange(memory.n_seeds) if learning is None else np.flatnonzero(learning)
-        if len(drawing):
-            rngs = [self.rngs[k] for k in drawing]
-            draws[drawing] = integers_below(rngs, memory.sizes[drawing], batch_size)
-        latest = (memory.pos - 1) % memory.capacity
-        return np.where(draws >= 0, memory.window_slots(draws), latest)
+        learning = np.ones(memory.n_seeds, dtype=bool) if learning is None else learning
+        if memory.sizes[learning].min(initial=1) < 1:
+            raise ValueError("a seed that learns has no episode in its replay memory yet")
+        slots = np.empty((memory.n_seeds, batch_size), dtype=np.int64)
+        draw_slots(*self.bit_generators(), np.asarray(learning, dtype=np.bool_), memory.arrays(),
+                   slots)  # fmt: skip
+        return slots
 
     def bit_generators(self) -> tuple:
         """The samplers' bit generators as compiled code calls them
@@ -804,6 +805,28 @@ def _whole(
         th.from_numpy(columns), th.from_numpy(values.transpose(0, 2, 1).copy()),
         th.ones((K, size), dtype=th.bool), n,
     )  # fmt: skip
+
+
+@njit(cache=True)
+def draw_slots(next_uint32, states, learning, memory, out):
+    """Each seed's minibatch slots ``out [K, B]``: uniform over its window of the memory, drawn
+    from its own generator (numpy's ``integers(0, size, B)``); a seed not ``learning`` draws
+    nothing and gets its latest episode's slot.
+
+    :param states: the bit generators' state addresses, one per seed (``uint64 [K]``).
+    :param learning: ``bool [K]``.
+    """
+    capacity, pos, starts, sizes = memory[0], memory[1], memory[2], memory[3]
+    K, B = out.shape
+    latest = (pos - 1) % capacity
+    for k in range(K):
+        if learning[k]:
+            fill_integers_below(next_uint32, states[k : k + 1], sizes[k : k + 1], out[k : k + 1])
+            for b in range(B):
+                out[k, b] = (starts[k] + out[k, b]) % capacity
+        else:
+            for b in range(B):
+                out[k, b] = latest
 
 
 @njit(cache=True)
