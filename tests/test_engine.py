@@ -49,6 +49,15 @@ def learner_tensors(learner) -> list[th.Tensor]:
     return tensors
 
 
+def assert_same_learner_tensors(a: Trainer, b: Trainer) -> None:
+    """Every learner's parameters and optimizer state, bit for bit."""
+    for chain_a, chain_b in zip(a.learners, b.learners, strict=True):
+        for x_learner, y_learner in zip(chain_a, chain_b, strict=True):
+            pairs = zip(learner_tensors(x_learner), learner_tensors(y_learner), strict=True)
+            for x, y in pairs:
+                assert th.equal(x, y)
+
+
 CASES = [  # (settings, seeds)
     (dict(learner="idqn", exploration="individual-actions", net="small"), None),
     (dict(learner="idqn", exploration="joint-rules", net="large"), [0, 1, 2, 3]),
@@ -211,10 +220,7 @@ def test_numba_run_resumes_bit_for_bit(tmp_path, options):
     resumed.load_state_dict(th.load(tmp_path / "checkpoint.pt", weights_only=False))
     for _ in range(40):
         resumed.run_iteration()
-    for chain_a, chain_b in zip(whole.learners, resumed.learners, strict=True):
-        for a, b in zip(chain_a, chain_b, strict=True):
-            for x, y in zip(learner_tensors(a), learner_tensors(b), strict=True):
-                assert th.equal(x, y)
+    assert_same_learner_tensors(whole, resumed)
 
 
 @pytest.mark.parametrize("optimizer", ["rmsprop", "adam"])
@@ -233,10 +239,7 @@ def test_numba_steps_follow_tensors_replaced_mid_run(tmp_path, optimizer):
     half.load_state_dict(th.load(tmp_path / "checkpoint.pt", weights_only=False))
     for _ in range(40):
         half.run_iteration()
-    for chain_a, chain_b in zip(whole.learners, half.learners, strict=True):
-        for a, b in zip(chain_a, chain_b, strict=True):
-            for x, y in zip(learner_tensors(a), learner_tensors(b), strict=True):
-                assert th.equal(x, y)
+    assert_same_learner_tensors(whole, half)
 
 
 def test_tensor_views_are_remade_when_a_tensor_moves():
