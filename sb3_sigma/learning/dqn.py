@@ -406,8 +406,7 @@ class NextStepDQN(DQN):
         mask = np.ones(n_seeds, dtype=bool) if learning is None else learning
         network, square_avgs, exp_avgs, last, counts = self._engine_arrays(adam)
         buffer, memory = self.replay_buffer, self.replay_buffer.memory
-        if memory.sizes[mask].min(initial=1) < 1:
-            raise ValueError("a seed that learns has no episode in its replay memory yet")
+        buffer.check_drawable(mask)
         next_uint32, generators = buffer.bit_generators()
         losses = np.full((gradient_steps, n_seeds), np.nan)
         beta1, beta2 = group.get("betas", (0.9, 0.999))

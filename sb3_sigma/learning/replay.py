@@ -683,12 +683,16 @@ class LearnerReplayBuffer(BaseBuffer):
         :func:`draw_slots`)."""
         memory = self.memory
         learning = np.ones(memory.n_seeds, dtype=bool) if learning is None else learning
-        if memory.sizes[learning].min(initial=1) < 1:
-            raise ValueError("a seed that learns has no episode in its replay memory yet")
+        self.check_drawable(learning)
         slots = np.empty((memory.n_seeds, batch_size), dtype=np.int64)
         draw_slots(*self.bit_generators(), np.asarray(learning, dtype=np.bool_), memory.arrays(),
                    slots)  # fmt: skip
         return slots
+
+    def check_drawable(self, learning: np.ndarray) -> None:
+        """:raises ValueError: a seed of ``learning`` (``bool [K]``) has no episode to draw."""
+        if self.memory.sizes[learning].min(initial=1) < 1:
+            raise ValueError("a seed that learns has no episode in its replay memory yet")
 
     def bit_generators(self) -> tuple:
         """The samplers' bit generators as compiled code calls them
