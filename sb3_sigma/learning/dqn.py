@@ -624,6 +624,26 @@ class NextStepDQN(DQN):
         q = network.history_q_values(history_features, context.expand(network.n_seeds, -1), sparse)
         return q[0] if network.n_seeds == 1 else q
 
+    def certain_greedy_actions(
+        self, history_features: np.ndarray, context: np.ndarray
+    ) -> np.ndarray | None:
+        """Each history's greedy action of every seed, ``int64 [K, n_histories]``, computed by
+        the numba engine where every one is certain to be the argmax of
+        :meth:`history_q_values` (:mod:`~sb3_sigma.learning.certain_greedy`); ``None`` where one
+        is not (a near tie, a non-finite value) or the learner is not on the numba engine: ask
+        :meth:`history_q_values`.
+
+        :param history_features: ``float32 [n_histories, d_history]``, as for
+            :meth:`history_q_values`; ``context`` ``float32 [K, d_context]``.
+        """
+        if self.engine != "numba" or not self.seed_batched:
+            return None
+        from .certain_greedy import certain_greedy_actions
+
+        greedy = np.empty((self.n_seeds, history_features.shape[0]), dtype=np.int64)
+        certain = certain_greedy_actions(history_features, context, *self._network_arrays(), greedy)
+        return greedy if certain else None
+
     def sync_target(self) -> None:
         """Update the target network of every seed: copy the online network (``tau = 1``, the
         thesis) or move the target a fraction ``tau`` of the way (SB3's ``polyak_update``)."""

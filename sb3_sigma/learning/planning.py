@@ -103,11 +103,16 @@ def plan_episode(
             if layout.rule_size:
                 parts.append(np.concatenate(earlier, axis=1)[:, : layout.rule_size])
             learner = learners[i][t]
-            q = learner.history_q_values(
-                th.from_numpy(layout.history_table).to(learner.device),
-                th.from_numpy(np.concatenate(parts, axis=1)).to(learner.device),
-            )
-            greedy, finite = greedy_actions(q.cpu().numpy())
+            context = np.concatenate(parts, axis=1)
+            greedy = learner.certain_greedy_actions(layout.history_table, context)
+            if greedy is not None:
+                finite = np.ones(n_seeds, dtype=bool)
+            else:
+                q = learner.history_q_values(
+                    th.from_numpy(layout.history_table).to(learner.device),
+                    th.from_numpy(context).to(learner.device),
+                )
+                greedy, finite = greedy_actions(q.cpu().numpy())
             if not finite.all():
                 if strict:
                     k = int(np.argmin(finite))
@@ -115,7 +120,7 @@ def plan_episode(
                     raise DivergedError(f"{seed}agent {i} at t={t} has non-finite Q-values")
                 for k in np.flatnonzero(~finite & (diverged == "")):
                     diverged[k] = f"agent {i} at t={t} has non-finite Q-values"
-            n_actions = q.shape[2]
+            n_actions = problem.n_actions[i]
             if exploration is None:
                 rule = deterministic_rule(greedy, n_actions)
             else:
