@@ -390,15 +390,16 @@ def td_step(
                     w1[k, c, j] -= lr32 * (x / (np.sqrt(v) + eps32))
                 last[k, c] = clock + 1
         elif optimizer == RMSPROP:
-            for c in range(n_in):
-                s = slot[c]
-                if s < 0:  # a zero gradient only decays the square average
-                    for j in range(H):
-                        v_w1[k, c, j] *= a32
-                    continue
+            # every square average decays (one pass over the flat rows), then the touched rows
+            # add their squared gradients: torch's float32 operations, in its order
+            decayed = v_w1[k].reshape(n_in * H)  # a view (reshape refuses a copy)
+            for i in range(n_in * H):
+                decayed[i] *= a32
+            for s in range(n_t):
+                c = touched[s]
                 for j in range(H):
                     x = g[s, j]
-                    v = v_w1[k, c, j] * a32 + c32 * x * x
+                    v = v_w1[k, c, j] + c32 * x * x
                     v_w1[k, c, j] = v
                     w1[k, c, j] -= lr32 * (x / (np.sqrt(v) + eps32))
         else:
