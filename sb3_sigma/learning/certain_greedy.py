@@ -40,12 +40,12 @@ def certain_greedy_actions(histories, context, w1, b1, w2, b2, greedy):
     and return whether every one of them is certain to be the action torch's float32 argmax
     gives (``False``: ``greedy`` is not to be used).
 
+    Every weight must be finite: torch's dense path multiplies every input (``inf * 0`` is
+    NaN), its sparse path pads each seed's non-zero inputs with some of its zero ones.
+
     :param histories: ``float32 [n_hist, d]``, the history features of every history (the
         first ``d`` inputs), shared by the seeds.
     :param context: ``float32 [K, c]``, each seed's context (the inputs after the history).
-
-    Every weight must be finite: torch's dense path multiplies every input (``inf * 0`` is
-    NaN), its sparse path pads each seed's non-zero inputs with some of its zero ones.
     """
     n_hist, d = histories.shape
     K, _, H = w1.shape
