@@ -216,3 +216,36 @@ def test_csr_orders_distinct_rows_by_entry_and_leaves_its_scratch_clean():
         np.testing.assert_array_equal(columns[part], np.flatnonzero(rows[s]))
         np.testing.assert_array_equal(values[part], rows[s][np.flatnonzero(rows[s])])
     assert (column.arrays()[-1] == -1).all()
+
+
+def test_rows_repeated_from_the_previous_call_get_the_entries_hashing_gives():
+    rng = np.random.default_rng(4)
+    base = np.stack(sparse_rows(rng, 4, 40))
+    signed = base.copy()
+    signed[1, np.flatnonzero(signed[1] == 0)[0]] = -0.0  # equal floats, other bytes
+    calls = [base, base, signed, base[[1, 0, 3, 2]], base[[1, 0, 3, 2]], base]
+    shortcut, hashed = ContextColumn(capacity=8, size=40), ContextColumn(capacity=8, size=40)
+    hashed._repeated_entries = lambda rows: [-1] * len(rows)
+    for n, rows in enumerate(calls):
+        slots = np.arange(4) + 4 * (n % 2)  # the ring wraps: earlier entries are released
+        for column in (shortcut, hashed):
+            column.put_rows(slots, rows)
+        assert shortcut.refcount == hashed.refcount and shortcut.digest_of == hashed.digest_of
+        np.testing.assert_array_equal(shortcut.slot_entry, hashed.slot_entry)
+    assert shortcut.next_id == hashed.next_id == 5  # four rows, and the -0.0 one of its own
+
+
+def test_a_loaded_state_forgets_the_previous_calls_rows():
+    rng = np.random.default_rng(5)
+    first, other = np.stack(sparse_rows(rng, 3, 30)), np.stack(sparse_rows(rng, 3, 30))
+    saved = ContextColumn(capacity=3, size=30)
+    saved.put_rows(np.arange(3), other)  # entries 0-2 hold other rows
+    state = saved.state_dict()
+    column, fresh = ContextColumn(capacity=3, size=30), ContextColumn(capacity=3, size=30)
+    column.put_rows(np.arange(3), first)  # entries 0-2 hold the first rows
+    column.load_state_dict(state)
+    fresh.load_state_dict(saved.state_dict())
+    for c in (column, fresh):
+        c.put_rows(np.arange(3), first)
+    np.testing.assert_array_equal(column.gather(np.arange(3)), first)
+    assert column.refcount == fresh.refcount and column.digest_of == fresh.digest_of

@@ -31,6 +31,10 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from ..core.draws import bit_generator_interfaces, fill_integers_below
 from ..core.inputs import InputLayout
 
+#: :meth:`ContextColumn.put_rows` keeps the previous call's rows up to this size (bytes) to find
+#: the repeated ones without hashing (a 50-seed sigma_2 of Dec-Tiger: 0.5 MB).
+LAST_ROWS_BYTES = 16 * 2**20
+
 
 @dataclass(frozen=True)
 class SparseInputs:
@@ -117,6 +121,7 @@ class ContextColumn:
         self.digest_of: dict[int, bytes] = {}
         self.next_id = 0
         self._marks = np.zeros(0, dtype=np.int64)
+        self._last_rows: tuple[np.ndarray, list[int]] | None = None  # see put_rows
 
     def _empty_arena(self) -> None:
         """No sparse rows: record r holds ``arena_columns`` and ``arena_values`` from
@@ -135,24 +140,41 @@ class ContextColumn:
 
     def put_rows(self, slots: np.ndarray, rows: np.ndarray) -> None:
         """Store ``rows[j]`` in ``slots[j]`` (distinct slots) for each j in turn, as :meth:`put`
-        one after the other would: the same entries, in the same order."""
+        one after the other would: the same entries, in the same order.
+
+        A row with the bytes of the same row of the previous call whose entry still lives is
+        that entry (an entry never changes, and one entry holds each digest) without hashing:
+        the seeds' contexts mostly repeat from one episode to the next. (The previous call's
+        rows are kept up to :data:`LAST_ROWS_BYTES`.)"""
         rows = np.ascontiguousarray(rows, dtype=np.float32)
         slots = np.asarray(slots, dtype=np.int64)
-        digests = [hashlib.blake2b(row, digest_size=16).digest() for row in rows.view(np.uint8)]
+        known = self._repeated_entries(rows)
         entries = []
         by_digest, refcount = self.by_digest, self.refcount
-        for old, digest, row in zip(self.slot_entry[slots].tolist(), digests, rows, strict=True):
-            entry = by_digest.get(digest)
-            if entry is None:
-                entry = self._new_entry(row)
-                by_digest[digest], self.digest_of[entry] = entry, digest
+        for old, entry, row in zip(self.slot_entry[slots].tolist(), known, rows, strict=True):
+            if entry not in refcount:  # not repeated (-1), or released since
+                digest = hashlib.blake2b(row.view(np.uint8), digest_size=16).digest()
+                entry = by_digest.get(digest)
+                if entry is None:
+                    entry = self._new_entry(row)
+                    by_digest[digest], self.digest_of[entry] = entry, digest
             refcount[entry] += 1  # before releasing the old row, which may be this one
             if old >= 0:
                 self._drop(old)
             entries.append(entry)
+        self._last_rows = (rows.copy(), entries) if rows.nbytes <= LAST_ROWS_BYTES else None
         self.slot_entry[slots] = entries
         self.slot_row[slots] = [self.dense_row.get(entry, -1) for entry in entries]
         self.slot_record[slots] = [self.sparse_record.get(entry, -1) for entry in entries]
+
+    def _repeated_entries(self, rows: np.ndarray) -> list[int]:
+        """Per row, the entry of the previous :meth:`put_rows`'s same row where their bytes are
+        equal, else -1."""
+        last = self._last_rows
+        if last is None or last[0].shape != rows.shape:
+            return [-1] * len(rows)
+        same = (rows.view(np.uint32) == last[0].view(np.uint32)).all(axis=1)
+        return np.where(same, last[1], -1).tolist()
 
     def _new_entry(self, row: np.ndarray) -> int:
         entry, self.next_id = self.next_id, self.next_id + 1
@@ -325,6 +347,7 @@ class ContextColumn:
             state.update({key: getattr(self, key) for key in self._STATE if key not in state})
         for key in self._STATE:
             setattr(self, key, state[key])
+        self._last_rows = None  # its entries were another state's
         self.arena_columns = self.arena_columns.copy()  # room to grow in place
         self.arena_values = self.arena_values.copy()
 
