@@ -73,13 +73,9 @@ def certain_greedy_actions(histories, context, w1, b1, w2, b2, greedy):
             shared[j] = b1[k, j]
             shared_size[j] = abs(b1[k, j])
         for col in range(c):
-            x = np.float64(context[k, col])
-            if x != 0.0:
+            if context[k, col] != 0.0:
                 context_terms += 1
-                for j in range(H):
-                    v = np.float64(w1[k, d + col, j]) * x
-                    shared[j] += v
-                    shared_size[j] += abs(v)
+                _add_input(w1[k, d + col], context[k, col], shared, shared_size)
         for h in range(n_hist):
             n = 1 + context_terms + history_terms[h]  # a zero term adds exactly nothing
             for j in range(H):
@@ -87,11 +83,7 @@ def certain_greedy_actions(histories, context, w1, b1, w2, b2, greedy):
                 pre_size[j] = shared_size[j]
             for m in range(history_terms[h]):
                 i = history_columns[h, m]
-                x = np.float64(histories[h, i])
-                for j in range(H):
-                    v = np.float64(w1[k, i, j]) * x
-                    pre[j] += v
-                    pre_size[j] += abs(v)
+                _add_input(w1[k, i], histories[h, i], pre, pre_size)
             for j in range(H):  # a non-finite input or weight it multiplied shows here
                 if not (np.isfinite(pre[j]) and np.isfinite(pre_size[j])):
                     return False
@@ -124,6 +116,16 @@ def certain_greedy_actions(histories, context, w1, b1, w2, b2, greedy):
                     return False  # within rounding of each other: ask torch
             greedy[k, h] = best
     return True
+
+
+@njit(cache=True, fastmath=_FAST, inline="always")
+def _add_input(weights, x, value, size):
+    """Add one input ``x``'s terms ``weights[j] * x`` (float64, exact) to the first layer's
+    sums ``value`` and their magnitudes to ``size``."""
+    for j in range(value.shape[0]):
+        v = np.float64(weights[j]) * np.float64(x)
+        value[j] += v
+        size[j] += abs(v)
 
 
 @njit(cache=True, inline="always")
